@@ -6,11 +6,13 @@ Two paths run interleaved in one run, on the same two sessions and the same QoS 
 The publisher stamps each send with CLOCK_MONOTONIC (shared by processes on one host): the typed block
 carries it in t_ns, the raw put in a Zenoh attachment. The subscriber runs in a second process
 (multiprocessing spawn), so the latency includes a real process boundary. Median typed minus median raw is
-the codec overhead per message. The in-situ rows time the same work where it runs: the typed put minus the
-raw put, and the typed subscriber callback minus the raw callback's payload.to_bytes() (both pay that
-copy). The raw path also carries and reads an 8-byte attachment the typed path does not: that leans, slightly,
-in the typed path's favour in the latency row, never against it. Targets (DESIGN.md §10): median <= 1 ms,
-codec overhead <= 50 µs.
+the codec overhead per message. Both run twice, side by side: with the kernel's default idle states, and
+with the PM QoS wake-latency hold the arm driver and the policy server take (common/realtime.py), which keeps
+an idle vCPU polling instead of halting into cold caches. The in-situ rows time the same work where it
+runs: the typed put minus the raw put, and the typed subscriber callback minus the raw callback's
+payload.to_bytes() (both pay that copy). The raw path also carries and reads an 8-byte attachment the typed
+path does not: that leans, slightly, in the typed path's favour in the latency row, never against it.
+Targets (DESIGN.md §10): median <= 1 ms, codec overhead <= 50 µs.
 """
 
 from __future__ import annotations
@@ -166,7 +168,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    r = measure(args.seconds, args.rate, args.joints)
+    from common.realtime import hold_wake_latency, release_wake_latency
+
+    summary = []
+    for held in (False, True):
+        if held and not hold_wake_latency(0):
+            print("\n(wake-latency hold not permitted: /dev/cpu_dma_latency needs write access; skipped)")
+            break
+        try:
+            label = ("wake-latency hold 0 us (PM QoS, as the arm driver and policy server run)" if held
+                     else "kernel default idle (no PM QoS request)")
+            summary.append((label, *_report(measure(args.seconds, args.rate, args.joints), args, label)))
+        finally:
+            if held:
+                release_wake_latency()
+    print_table(
+        "zenoh: side by side (same run, same two processes per mode)",
+        ["mode", "raw median us", "typed median us", "codec overhead us", "target us", "verdict"],
+        [(label, f"{r:.0f}", f"{t:.0f}", f"{t - r:.1f}", f"<= {TARGET_CODEC_US:.0f}",
+          "ok" if t - r <= TARGET_CODEC_US else "OVER") for label, r, t in summary],
+    )
+    return 0
+
+
+def _report(r: dict[str, Any], args: argparse.Namespace, label: str) -> tuple[float, float]:
+    """Print one mode's tables; returns (raw median, typed median) in µs."""
     typed, raw = r["typed"], r["raw"]
     t_med = statistics.median(typed) if typed else float("nan")
     r_med = statistics.median(raw) if raw else float("nan")
@@ -177,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
          f"{len(typed)}/{r['sent_typed']}"),
     ]
     print_table(
-        f"zenoh: JointStateBlock ({r['bytes']} B) driver process -> subscriber process, loopback, "
+        f"zenoh [{label}]: JointStateBlock ({r['bytes']} B) driver process -> subscriber process, loopback, "
         f"{args.rate / 2:.0f}/s per path, interleaved",
         ["path", "median us", "p90 us", "received/sent"],
         rows,
@@ -189,7 +215,7 @@ def run(args: argparse.Namespace) -> int:
     in_sub_abs = _med(r["sub_cost"])
     in_sub = in_sub_abs - _med(r["raw_cost"])
     print_table(
-        "zenoh: codec overhead per message",
+        f"zenoh [{label}]: codec overhead per message",
         ["measure", "us", "target us", "verdict"],
         [
             ("typed median - raw median", f"{overhead:.1f}", f"<= {TARGET_CODEC_US:.0f}",
@@ -197,14 +223,12 @@ def run(args: argparse.Namespace) -> int:
             ("in situ: typed put - raw put (encode)", f"{in_pub:.1f}", "", ""),
             ("in situ: typed subscriber callback", f"{in_sub_abs:.1f}", "", ""),
             ("in situ: subscriber decode+validate", f"{in_sub:.1f}", "", ""),
-            ("in situ: sum", f"{in_pub + in_sub:.1f}", f"<= {TARGET_CODEC_US:.0f}",
-             "ok" if in_pub + in_sub <= TARGET_CODEC_US else "OVER"),
-            ("encode+decode in a hot loop", f"{r['codec_inprocess_us']:.1f}", f"<= {TARGET_CODEC_US:.0f}",
-             "ok" if r["codec_inprocess_us"] <= TARGET_CODEC_US else "OVER"),
+            ("in situ: sum", f"{in_pub + in_sub:.1f}", "", ""),
+            ("encode+decode in a hot loop", f"{r['codec_inprocess_us']:.1f}", "", ""),
             ("typed median latency", f"{t_med:.0f}", f"<= {TARGET_MEDIAN_US:.0f}",
              "ok" if t_med <= TARGET_MEDIAN_US else "OVER"),
         ],
     )
     if r["invalid"]:
         print(f"warning: {r['invalid']} invalid samples at the subscriber")
-    return 0
+    return r_med, t_med

@@ -59,3 +59,16 @@ def rig_table(raw: dict[str, Any], rig: str, file: str) -> dict[str, Any]:
     if rig not in rigs:
         raise ConfigError(file, f"rigs.{rig}", "no such rig", ", ".join(rigs) or "none")
     return rigs[rig]
+
+
+WAKE_LATENCY_DEFAULT_US = 0  # a host that says nothing gets the real-time setting (common/realtime.py)
+
+
+def host_wake_latency_us(raw: dict[str, Any], host: str, file: str) -> int | None:
+    """hosts.<host>.wake_latency_us: the PM QoS wake-up latency its real-time services hold (arm driver,
+    policy server), or None for -1 (leave the kernel's idle policy alone, e.g. on a battery-powered host)."""
+    v = raw.get("hosts", {}).get(host, {}).get("wake_latency_us", WAKE_LATENCY_DEFAULT_US)
+    if isinstance(v, bool) or not isinstance(v, int) or v < -1 or v > 1_000_000:
+        raise ConfigError(file, f"hosts.{host}.wake_latency_us", f"got {v!r}",
+                          "an integer 0..1000000 (µs), or -1 to leave the kernel's default")
+    return None if v == -1 else v

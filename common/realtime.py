@@ -20,6 +20,15 @@ isolated core, pass spin_s (the longest spin; the spin used adapts to the measur
 Real periods are kept in a preallocated ring so `stats()` can report a median and counts without allocating
 per tick. `config_realtime_process()` asks for SCHED_FIFO and CPU affinity, and quietly does without when
 the process is not permitted (on this VM SCHED_FIFO does not help anyway; see FACTS.md).
+
+`hold_wake_latency(us)` is the other half of a real-time host setup (cyclictest does it by default): a PM QoS
+request through /dev/cpu_dma_latency that keeps every CPU out of idle states slower to leave than `us`. With
+0 the idle CPUs poll instead of halting. On this VM a halted vCPU wakes into cold caches: a state block's
+decode cost 60-70 µs on a subscriber woken 100 times a second against 9 µs in a hot loop, the 1 kHz loop
+missed 5 ticks in 5 s instead of ~40, and the policy server's tiny forward fell from ~7 to ~5 ms. The price
+is power (idle CPUs spin), so it is a per-host setting (hosts.<name>.wake_latency_us, -1 leaves the kernel's
+default). The request lives exactly as long as the open file: the kernel drops it when the process exits or
+crashes, so it can never outlive the service.
 """
 
 from __future__ import annotations
@@ -41,6 +50,8 @@ DT_STATE = 0.01  # state blocks and the policy's chunk rows: 100 Hz
 _RING = 1 << 14  # periods kept for stats(): ~16 s at 1 kHz
 _MIN_SPIN_S = 20e-6
 _PR_SET_TIMERSLACK = 29
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
+_wake_hold: tuple[int, int] | None = None  # (fd, µs) of this process's PM QoS request
 
 
 def reduce_timer_slack() -> bool:
@@ -171,16 +182,61 @@ class RateKeeper:
         }
 
 
+def hold_wake_latency(us: int = 0, path: str = CPU_DMA_LATENCY) -> bool:
+    """Ask that no CPU take longer than `us` µs to leave idle, for the rest of this process's life (see the
+    module docstring). Idempotent: a second call replaces the first request. False (with a log line saying
+    why) where the file is missing or not writable: the service runs on, only with slower wake-ups."""
+    global _wake_hold
+    if us < 0:
+        raise ValueError(f"wake latency {us} µs: must be >= 0 (-1 in a config means: do not hold)")
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as exc:
+        log.info("wake latency %d µs not held: %s: %s (needs write access; runs on with the default)",
+                 us, path, exc.strerror or exc)
+        return False
+    try:
+        os.write(fd, int(us).to_bytes(4, "little", signed=True))
+    except OSError as exc:
+        os.close(fd)
+        log.info("wake latency %d µs not held: writing %s: %s", us, path, exc.strerror or exc)
+        return False
+    release_wake_latency()
+    _wake_hold = (fd, int(us))
+    return True
+
+
+def wake_latency_held() -> int | None:
+    """The µs this process currently requests, or None."""
+    return None if _wake_hold is None else _wake_hold[1]
+
+
+def release_wake_latency() -> None:
+    """Withdraw this process's request (closing the file is the withdrawal)."""
+    global _wake_hold
+    if _wake_hold is not None:
+        fd, _wake_hold = _wake_hold[0], None
+        os.close(fd)
+
+
 def config_realtime_process(
-    cores: int | Iterable[int] | None = None, priority: int | None = None, *, disable_gc: bool = False
+    cores: int | Iterable[int] | None = None,
+    priority: int | None = None,
+    *,
+    disable_gc: bool = False,
+    wake_latency_us: int | None = None,
 ) -> dict[str, bool]:
-    """Pin to cores and ask for SCHED_FIFO at priority; each step is skipped quietly (debug log) when the
-    OS or the permissions say no. Returns what was applied: {"affinity", "fifo", "gc_disabled",
-    "timer_slack"} -> bool. Timer slack is always reduced (per thread, see reduce_timer_slack).
+    """Pin to cores, ask for SCHED_FIFO at priority and hold the wake latency (when not None); each step is
+    skipped quietly (log) when the OS or the permissions say no. Returns what was applied: {"affinity",
+    "fifo", "gc_disabled", "timer_slack", "wake_latency"} -> bool. Timer slack is always reduced (per
+    thread, see reduce_timer_slack).
 
     disable_gc is opt-in: openpilot turns gc off in its loops, but a long-running Python service that makes
     reference cycles would then leak, so only a loop known to be cycle-free should ask for it."""
-    applied = {"affinity": False, "fifo": False, "gc_disabled": False, "timer_slack": reduce_timer_slack()}
+    applied = {"affinity": False, "fifo": False, "gc_disabled": False, "timer_slack": reduce_timer_slack(),
+               "wake_latency": False}
+    if wake_latency_us is not None:
+        applied["wake_latency"] = hold_wake_latency(wake_latency_us)
     if cores is not None:
         cpus = {cores} if isinstance(cores, int) else set(cores)
         try:

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common.deployment import host_wake_latency_us
 from common.errors import ConfigError
 from common.names import NAME_PATTERN, is_name
 
@@ -28,6 +29,7 @@ class Host:
     roles: tuple[str, ...]
     arm_cores: tuple[int, ...] = ()
     arm_priority: int = 80
+    wake_latency_us: int | None = 0  # PM QoS hold of its real-time services; None: the kernel's default
 
 
 @dataclass(frozen=True)
@@ -101,7 +103,8 @@ def load_deployment(path: str | Path) -> Deployment:
         prio = h.get("arm_priority", 80)
         if not isinstance(prio, int) or not 1 <= prio <= 99:
             raise ConfigError(str(path), f"hosts.{name}.arm_priority", f"got {prio!r}", "1..99")
-        hosts[name] = Host(name, str(h.get("address", "127.0.0.1")), roles, tuple(cores), prio)
+        wake = host_wake_latency_us(raw, name, str(path))
+        hosts[name] = Host(name, str(h.get("address", "127.0.0.1")), roles, tuple(cores), prio, wake)
     rigs = _table(raw, "rigs", path)
     _named(rigs, "rigs", path)
     for name, r in rigs.items():

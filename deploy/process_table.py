@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from common.deployment import WAKE_LATENCY_DEFAULT_US
 from deploy.deployment import Deployment, Host
 
 # ---- when a row runs: tiny named predicates over (deployment, host, instance table) ----
@@ -95,6 +96,7 @@ PROCESSES: tuple[ProcessRow, ...] = (
             "{device}",
             "{rig_args}",
             "{connect_args}",
+            "{wake_args}",
         ),
         role="policy",
         when=has_checkpoint,
@@ -142,7 +144,8 @@ def _instances(row: ProcessRow, dep: Deployment, host: Host) -> list[tuple[dict,
 
 def _argv(template: tuple[str, ...], fill: dict[str, str], dep: Deployment, host: Host) -> tuple[str, ...]:
     """Fill a row's argv; "{rig_args}" becomes --rig R per rig the policy serves, "{connect_args}"
-    --connect to this host's router (nothing without one)."""
+    --connect to this host's router (nothing without one), "{wake_args}" the host's wake-latency hold when it
+    is not the default (the server's flags, unlike the arm driver, do not come from the deployment file)."""
     out: list[str] = []
     for a in template:
         if a == "{rig_args}":
@@ -151,6 +154,10 @@ def _argv(template: tuple[str, ...], fill: dict[str, str], dep: Deployment, host
         elif a == "{connect_args}":
             ep = dep.router_endpoint(host.name)
             out += ["--connect", ep] if ep else []
+        elif a == "{wake_args}":
+            if host.wake_latency_us != WAKE_LATENCY_DEFAULT_US:
+                us = -1 if host.wake_latency_us is None else host.wake_latency_us
+                out += ["--wake-latency-us", str(us)]
         else:
             out.append(a.format(**fill))
     return tuple(out)

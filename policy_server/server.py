@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from common.deployment import read_deployment, transport_for_host
+from common.deployment import host_wake_latency_us, read_deployment, transport_for_host
 from common.entry import standalone_main
 from common.errors import BiactError, ConfigError
 from common.transport import TransportConfig, open_session
@@ -48,6 +48,9 @@ class ServeConfig:
     max_frame_age_ms: float = 250.0
     threads: int = 0  # torch CPU threads; 0: torch's default, but 1 on a machine with <= 2 cores
     stall_ms: float = 20.0  # no state for this long: answer the newest observation (lockstep sim pauses)
+    # PM QoS wake-latency hold (common/realtime.hold_wake_latency): an idle CPU that polls instead of
+    # halting answers the next observation without a cold wake-up. -1 (None here): leave the kernel's default.
+    wake_latency_us: int | None = 0
     transport: TransportConfig = field(default_factory=TransportConfig)
 
     def __post_init__(self) -> None:
@@ -62,6 +65,8 @@ class ServeConfig:
             raise ValueError(f"mode: {self.mode!r} is not one of {', '.join(MODES)}")
         if not 0.0 < self.threshold <= 1.0:
             raise ValueError(f"threshold: {self.threshold} must be in (0, 1]")
+        if self.wake_latency_us is not None and self.wake_latency_us < 0:
+            self.wake_latency_us = None  # -1 (the only way a TOML file or a flag can say none): do not hold
 
 
 def _device(name: str) -> str:
@@ -80,6 +85,11 @@ def serve(cfg: ServeConfig, stop: threading.Event, ready: threading.Event | None
     from policy_server.serving import PolicyServer
 
     device = _device(cfg.device)
+    if cfg.wake_latency_us is not None:
+        from common.realtime import hold_wake_latency
+
+        if hold_wake_latency(cfg.wake_latency_us):
+            log.info("holding the CPU wake-up latency at %d µs (PM QoS) while serving", cfg.wake_latency_us)
     if cfg.threads > 0:
         import torch
 
@@ -131,6 +141,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         help="torch CPU threads (default torch's; 1 is often faster on a busy 2-core machine)",
     )
+    p.add_argument(
+        "--wake-latency-us",
+        type=int,
+        help="hold the CPUs' wake-up latency at this many µs while serving (PM QoS; default 0 where "
+        "permitted, -1: leave the kernel's default)",
+    )
     t = p.add_argument_group("transport (without --config)")
     t.add_argument(
         "--zenoh-mode", default="peer", choices=["peer", "client"], help="zenoh mode (default peer)"
@@ -174,7 +190,8 @@ def from_deployment(raw: dict[str, Any], file: str) -> ServeConfig:
     transport = transport_for_host(raw, host, file, "policy")
     kw = {k: pol[k] for k in POLICY_KEYS[2:] if k in pol}
     try:
-        return ServeConfig(checkpoint=Path(pol["checkpoint"]), transport=transport, **kw)
+        return ServeConfig(checkpoint=Path(pol["checkpoint"]), transport=transport,
+                           wake_latency_us=host_wake_latency_us(raw, host, file), **kw)
     except (TypeError, ValueError) as exc:
         raise ConfigError(file, "policy", str(exc)) from None
 
@@ -190,6 +207,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
             ("threshold", args.threshold),
             ("max_rate_hz", args.max_rate_hz),
             ("threads", args.threads),
+            ("wake_latency_us", args.wake_latency_us),  # -1 becomes None in ServeConfig
         )
         if v is not None
     }

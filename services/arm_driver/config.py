@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from common.deployment import transport_for_host
+from common.deployment import host_wake_latency_us, transport_for_host
 from common.errors import ConfigError
 from common.names import NAME_PATTERN, is_name
 from common.transport import TransportConfig
@@ -72,6 +72,7 @@ class DriverConfig:
     clock: str = "sim"  # "sim": this driver publishes the sim clock; "realtime": host clock
     cores: tuple[int, ...] = ()
     priority: int | None = None
+    wake_latency_us: int | None = 0  # PM QoS hold (common/realtime.hold_wake_latency); None: do not hold
 
 
 def _num(
@@ -191,4 +192,5 @@ def load_driver_config(path: str | Path, rig: str) -> DriverConfig:
         clock=clock,
         cores=tuple(host.get("arm_cores", ())),
         priority=host.get("arm_priority"),
+        wake_latency_us=host_wake_latency_us(raw, rc.host, file),
     )

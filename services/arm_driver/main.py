@@ -47,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
             cfg.transport, connect=list(args.connect or []), listen=list(args.listen or [])))
     if args.pace:
         cfg = dataclasses.replace(cfg, rig=dataclasses.replace(cfg.rig, pace=args.pace))
-    applied = config_realtime_process(cfg.cores or None, cfg.priority if cfg.rig.backend != "sim" else None)
+    applied = config_realtime_process(cfg.cores or None, cfg.priority if cfg.rig.backend != "sim" else None,
+                                      wake_latency_us=cfg.wake_latency_us)
     service = ArmDriverService.build(cfg, seed=args.seed, object_name=args.object)
     stop = threading.Event()
 

@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
 
 import numpy as np
+import pytest
 
 from common import keys
 from common.clock import DeploymentClock, RealtimeClock, SimClock
 from common.messages import Clock
-from common.realtime import RateKeeper
+from common.realtime import RateKeeper, hold_wake_latency
 from common.transport import TypedPublisher
 
 
@@ -81,8 +83,34 @@ def test_config_realtime_process_degrades_quietly():
     plain, asked, impossible = json.loads(out.stdout)
     assert {k: plain[k] for k in ("affinity", "fifo", "gc_disabled")} == dict.fromkeys(
         ("affinity", "fifo", "gc_disabled"), False)
-    assert set(asked) == {"affinity", "fifo", "gc_disabled", "timer_slack"}
+    assert set(asked) == {"affinity", "fifo", "gc_disabled", "timer_slack", "wake_latency"}
+    assert plain["wake_latency"] is False and asked["wake_latency"] is False  # not asked for: not held
     assert impossible["affinity"] is False and impossible["fifo"] is False
+
+
+def test_wake_latency_hold_is_visible_while_held_and_refused_cleanly(tmp_path):
+    # A child process holds the request and reads the kernel's effective value back through the same
+    # device: while held it can be no higher than what was asked. Where the device is not writable (not
+    # root) the hold must say no without raising. A path that is not a device is refused the same way.
+    code = (
+        "import json, os; from common import realtime as r;"
+        "ok = r.hold_wake_latency(0); eff = None\n"
+        "if ok:\n"
+        "    fd = os.open(r.CPU_DMA_LATENCY, os.O_RDONLY)\n"
+        "    eff = int.from_bytes(os.read(fd, 4), 'little', signed=True)\n"
+        "held = r.wake_latency_held(); r.release_wake_latency()\n"
+        f"bad = r.hold_wake_latency(5, path={str(tmp_path / 'missing' / 'x')!r})\n"
+        "print(json.dumps([ok, eff, held, r.wake_latency_held(), bad]))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    ok, eff, held, after, bad = json.loads(out.stdout)
+    writable = os.access("/dev/cpu_dma_latency", os.W_OK)
+    assert ok is writable
+    if ok:
+        assert eff == 0 and held == 0
+    assert after is None and bad is False
+    with pytest.raises(ValueError, match="must be >= 0"):
+        hold_wake_latency(-1)
 
 
 def test_clocks():

@@ -107,6 +107,21 @@ def test_process_table_expands_per_host(tmp_path: Path) -> None:
     )
     with pytest.raises(ConfigError, match="hosts"):
         expand(dep, "nosuchhost")
+    # a host that opts out of the PM QoS wake-latency hold passes that on to the server's flags
+    gpu_roles = 'roles = ["router", "policy"]'
+    cfg.write_text(TWO_HOSTS.replace(gpu_roles, gpu_roles + "\nwake_latency_us = -1"))
+    gpu = {p.name: p for p in expand(load_deployment(cfg), "gpu")}
+    assert gpu["policy_server"].argv[-2:] == ("--wake-latency-us", "-1")
+
+
+@pytest.mark.parametrize("bad", ["-2", "true", '"0"', "2000000"])
+def test_bad_wake_latency_names_file_field_and_allowed_values(tmp_path: Path, bad: str) -> None:
+    cfg = tmp_path / "lab.toml"
+    cfg.write_text(TWO_HOSTS.replace("arm_priority = 90", f"arm_priority = 90\nwake_latency_us = {bad}"))
+    with pytest.raises(ConfigError) as err:
+        load_deployment(cfg)
+    msg = str(err.value)
+    assert "lab.toml" in msg and "hosts.robot.wake_latency_us" in msg and "-1" in msg
 
 
 def test_units_carry_services_and_realtime_settings(tmp_path: Path) -> None:

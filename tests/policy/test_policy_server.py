@@ -233,6 +233,9 @@ def test_serve_reads_a_deployment_file():
     raw["policy"]["checkpoint"] = "runs/ckpt"
     cfg = from_deployment(raw, "sim.toml")
     assert cfg.rigs == ["omx"] and cfg.device == "cpu" and str(cfg.checkpoint) == "runs/ckpt"
+    assert cfg.wake_latency_us == 0  # the host's PM QoS hold (deploy/sim.toml)
+    raw["hosts"]["local"]["wake_latency_us"] = -1
+    assert from_deployment(raw, "sim.toml").wake_latency_us is None
     assert (
         cfg.transport.connect == [raw["zenoh"]["routers"]["local"]] and not cfg.transport.multicast_scouting
     )
