@@ -25,6 +25,7 @@ matters more on a shared CPU, ~90 µs instead of ~150 µs with cold caches.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -610,7 +611,7 @@ def decode(data: bytes | bytearray | memoryview, expected: type | None = None) -
     # raises nothing (it returns None for anything it does not recognise, and _decode then decides).
     if (type(data) is bytes and (expected is JointStateBlock or expected is None)
             and len(data) <= MAX_MESSAGE_BYTES and data.startswith(_STATE_P0)):
-        fast = _state_from_bytes_fast(data)
+        fast = _state_from_bytes_rx(data)
         if fast is not None:
             return fast
     try:
@@ -644,8 +645,8 @@ def _decode(data: bytes | bytearray | memoryview, expected: type | None) -> Any:
         raise MessageError("v", f"unsupported version {_short(version)} of {schema} (reads {cls.VERSION})")
     if cls is JointStateBlock:
         block = _state_from_wire_fast(obj) or _from_wire_generic(obj, cls)
-        # a valid block whose bytes were not recognised: learn its rig/arm/joints for the byte-level path
-        _learn_ident(block.rig, block.arm, tuple(block.joints))
+        # a valid block whose bytes were not recognised: learn its layout for the one-regex path
+        _learn_layout(block.rig, block.arm, tuple(block.joints), block.n, block.mode)
         return block
     return _from_wire_generic(obj, cls)
 
@@ -789,8 +790,6 @@ _EMPTY_LIST = _pk([])
 # (rig, arm, joints tuple, n, mode) -> (ident, n_and_dt, mode_and_faults, tails) for encode, where ident is
 # rig..first_tick key, and tails the ten stretches before each data bin.
 _ENC_LAYOUTS: dict[tuple[Any, ...], tuple[bytes, bytes, bytes, tuple[bytes, ...]]] = {}
-# ident bytes (rig, arm, joints, "first_tick" key) -> (rig, arm, joints tuple), for decode
-_DEC_IDENTS: dict[bytes, tuple[str, str, tuple[str, ...]]] = {}
 # (n, j) -> the ten stretches before each data bin
 _TAILS: dict[tuple[int, int], tuple[bytes, ...]] = {}
 _FIRST_TICK_KEY = _pk("first_tick")
@@ -816,16 +815,6 @@ def _tails(n: int, j: int) -> tuple[bytes, ...]:
     return tails
 
 
-def _learn_ident(rig: str, arm: str, joints: tuple[str, ...]) -> bytes:
-    """Remember a validated (rig, arm, joints) so the decoder recognises its bytes; returns them."""
-    ident = _ident_bytes(rig, arm, joints)
-    if ident not in _DEC_IDENTS:
-        if len(_DEC_IDENTS) > _CACHE_MAX:
-            _DEC_IDENTS.clear()
-        _DEC_IDENTS[ident] = (rig, arm, joints)
-    return ident
-
-
 def _state_bytes_fast(msg: JointStateBlock) -> bytes | None:
     """The canonical encoding of a valid, plain state block, or None (the caller takes the generic path)."""
     n, joints, mode, faults = msg.n, msg.joints, msg.mode, msg.faults
@@ -842,7 +831,8 @@ def _state_bytes_fast(msg: JointStateBlock) -> bytes | None:
     if lay is None:
         if not (_name_ok(rig) and _name_ok(arm) and _name_ok(mode) and _joints_ok(joints)):
             return None
-        ident = _learn_ident(rig, arm, key[2])
+        ident = _ident_bytes(rig, arm, key[2])
+        _learn_layout(rig, arm, key[2], n, mode)  # this process then decodes what it sends on the fast path
         lay = (ident, _STATE_N + _pk(n) + _STATE_DT, _STATE_MODE + _pk(mode) + _STATE_FAULTS,
                _tails(n, len(joints)))
         if len(_ENC_LAYOUTS) > _CACHE_MAX:
@@ -850,7 +840,7 @@ def _state_bytes_fast(msg: JointStateBlock) -> bytes | None:
         _ENC_LAYOUTS[key] = lay
     shape = (n, len(joints))
     leader, follower = msg.leader, msg.follower
-    if type(leader) is not ArmSignals or type(follower) is not ArmSignals:
+    if not (type(leader) in _PLAIN_SIGNALS and type(follower) in _PLAIN_SIGNALS):
         return None
     arrays = (leader.pos, leader.vel, leader.tau, leader.i_cmd, leader.i_meas,
               follower.pos, follower.vel, follower.tau, follower.i_cmd, follower.i_meas)
@@ -871,95 +861,116 @@ def _state_bytes_fast(msg: JointStateBlock) -> bytes | None:
         return None
 
 
-_INT_WIDTH = {0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8, 0xD0: 1, 0xD1: 2, 0xD2: 4, 0xD3: 8}
+# Decoding goes one step further: per known layout (rig, arm, joints, n, mode; learned from a block that
+# passed the full validation, or from this process's own encoder) one compiled regular expression checks the
+# whole message in a single C call: every constant stretch byte for byte, each of the four ints in any msgpack
+# int format, each data bin at its exact length, and nothing after. Its four int groups are then unpacked and
+# range-checked (_envelope_ok). So a match means exactly what the generic path would accept, with the same
+# values. Measured on this VM, a subscriber woken 100 times a second: the byte-template walk above (30
+# startswith/int steps and ten ndarray constructions) cost ~55-70 µs in situ against ~9 µs in a hot loop;
+# the regex is ~1 µs hot and most of a wake-up's cold cost went with the Python steps. The ten arrays are
+# made on first access (_WireArmSignals), as read-only views of the received bytes: a consumer that reads
+# follower pos/vel/tau pays for three views, not ten.
+
+_MP_INT = rb"((?:[\x00-\x7f]|[\xe0-\xff]|[\xcc\xd0].|[\xcd\xd1]..|[\xce\xd2].{4}|[\xcf\xd3].{8}))"
+_RX_DATA_MAX = 1 << 20  # bigger blocks (never the driver's) take the map-level path
 
 
-def _int_at(b: bytes, pos: int) -> tuple[int | None, int]:
-    """A msgpack int at b[pos] and the position after it; (None, pos) if there is no int there."""
-    c = b[pos]
-    if c < 0x80:
-        return c, pos + 1
-    if c >= 0xE0:
-        return c - 256, pos + 1
-    w = _INT_WIDTH.get(c)
-    if w is None:
-        return None, pos
-    end = pos + 1 + w
-    if end > len(b):
-        return None, pos
-    return int.from_bytes(b[pos + 1:end], "big", signed=c >= 0xD0), end
+@dataclass(frozen=True, slots=True)
+class _RxLayout:
+    rx: re.Pattern[bytes]
+    rig: str
+    arm: str
+    joints: tuple[str, ...]
+    n: int
+    mode: str
+    sides: tuple[tuple[dict[str, int], tuple[int, int]], ...]  # leader, follower: ({signal: offset}, shape)
 
 
-def _state_from_bytes_fast(b: bytes) -> JointStateBlock | None:
-    """Decode a canonically encoded state block straight from its bytes, or None (take the generic path).
-    Applies the same rules as the generic path; the arrays are read-only views of b."""
-    try:
-        pos = len(_STATE_P0)
-        seq, pos = _int_at(b, pos)
-        if not b.startswith(_STATE_P1, pos):
-            return None
-        t_ns, pos = _int_at(b, pos + len(_STATE_P1))
-        # rig, arm and joints: one known stretch of bytes (learned from a validated message), ending at the
-        # "first_tick" key. A name may contain those bytes too, so try a few occurrences; msgpack is
-        # self-delimiting, so a known stretch that matches is exactly how msgpack itself would read them.
-        ident = None
-        end = pos
-        for _ in range(4):
-            end = b.find(_FIRST_TICK_KEY, end + 1)
-            if end < 0:
-                return None
-            ident = _DEC_IDENTS.get(b[pos:end + len(_FIRST_TICK_KEY)])
-            if ident is not None:
+_RX_LAYOUTS: dict[tuple[Any, ...], _RxLayout] = {}
+_rx_recent: list[_RxLayout] = []  # most recently matched first; a subscriber usually sees one layout
+
+
+def _learn_layout(rig: str, arm: str, joints: tuple[str, ...], n: int, mode: str) -> None:
+    """Compile the decoder's regex for a validated block layout (idempotent, bounded)."""
+    key = (rig, arm, joints, n, mode)
+    if key in _RX_LAYOUTS or n * len(joints) * 8 > _RX_DATA_MAX:
+        return
+    nbytes = n * len(joints) * 8
+    head = (re.escape(_STATE_P0) + _MP_INT + re.escape(_STATE_P1) + _MP_INT
+            + re.escape(_ident_bytes(rig, arm, joints)) + _MP_INT + re.escape(_STATE_N + _pk(n) + _STATE_DT)
+            + _MP_INT)
+    fixed = _STATE_MODE + _pk(mode) + _STATE_FAULTS + _EMPTY_LIST
+    body, pos = re.escape(fixed), len(fixed)
+    offsets: tuple[dict[str, int], dict[str, int]] = ({}, {})
+    for k, tail in enumerate(_tails(n, len(joints))):
+        body += re.escape(tail) + b".{%d}" % nbytes
+        pos += len(tail)
+        offsets[k // len(SIGNALS)][SIGNALS[k % len(SIGNALS)]] = pos
+        pos += nbytes
+    if len(_RX_LAYOUTS) > _CACHE_MAX:
+        _RX_LAYOUTS.clear()
+        _rx_recent.clear()
+    shape = (n, len(joints))
+    _RX_LAYOUTS[key] = _RxLayout(re.compile(head + body, re.DOTALL), rig, arm, joints, n, mode,
+                                 ((offsets[0], shape), (offsets[1], shape)))
+
+
+class _WireArmSignals(ArmSignals):
+    """ArmSignals decoded from bytes: each signal becomes a read-only view of the message on first access."""
+
+    __slots__ = ("_buf", "_base", "_side")  # the message, where its dt_ns int ends, (offsets, shape)
+
+    def __getattr__(self, name: str) -> Any:
+        # Only reached for an unset slot, i.e. a signal not looked at yet (or a genuinely missing name).
+        if name[0] == "_":
+            raise AttributeError(name)
+        offsets, shape = self._side
+        off = offsets.get(name)
+        if off is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        arr = np.ndarray(shape, _F8, self._buf, self._base + off)
+        setattr(self, name, arr)
+        return arr
+
+
+_PLAIN_SIGNALS = (ArmSignals, _WireArmSignals)
+
+
+def _state_from_bytes_rx(b: bytes) -> JointStateBlock | None:
+    """A canonically laid-out state block of a known layout, decoded with one regex match; None otherwise."""
+    for lay in _rx_recent:
+        mt = lay.rx.fullmatch(b)
+        if mt is not None:
+            break
+    else:
+        for lay in tuple(_RX_LAYOUTS.values()):  # a snapshot: another thread may be learning a layout
+            mt = lay.rx.fullmatch(b)
+            if mt is not None:
+                _rx_recent.insert(0, lay)
+                del _rx_recent[4:]
                 break
-        if ident is None:
+        else:
             return None
-        first_tick, pos = _int_at(b, end + len(_FIRST_TICK_KEY))
-        if not b.startswith(_STATE_N, pos):
-            return None
-        n, pos = _int_at(b, pos + len(_STATE_N))
-        if not b.startswith(_STATE_DT, pos):
-            return None
-        dt_ns, pos = _int_at(b, pos + len(_STATE_DT))
-        if not (_envelope_ok(seq, t_ns, first_tick, n, dt_ns) and b.startswith(_STATE_MODE, pos)):
-            return None
-        pos += len(_STATE_MODE)
-        c = b[pos]
-        if not 0xA0 <= c <= 0xBF:  # a fixstr: every valid mode name is shorter than 32 bytes
-            return None
-        end = pos + 1 + (c - 0xA0)
-        mode = b[pos + 1:end].decode()
-        if not (_name_ok(mode) and b.startswith(_STATE_FAULTS, end)):
-            return None
-        pos = end + len(_STATE_FAULTS)
-        if b[pos] != 0x90:  # faults present: rare, and the generic path checks them
-            return None
-        pos += 1
-        rig, arm, joints = ident
-        j = len(joints)
-        shape = (n, j)
-        nbytes = n * j * 8
-        arrs = []
-        for tail in _tails(n, j):
-            if not b.startswith(tail, pos):
-                return None
-            pos += len(tail)
-            arrs.append(np.ndarray(shape, _F8, b, pos))  # read-only view of the received bytes, no copy
-            pos += nbytes
-        if pos != len(b):
-            return None
-    except (IndexError, UnicodeDecodeError, ValueError, TypeError):
+    g1, g2, g3, g4 = mt.groups()
+    seq, t_ns, first_tick, dt_ns = _unpack(g1), _unpack(g2), _unpack(g3), _unpack(g4)
+    if not _envelope_ok(seq, t_ns, first_tick, lay.n, dt_ns):
         return None
-    # Filled slot by slot rather than through the dataclasses' keyword __init__ (every field is set here,
-    # and none has a __post_init__): with cold caches that halves the cost of building the three objects.
-    leader = _new(ArmSignals)
-    leader.pos, leader.vel, leader.tau, leader.i_cmd, leader.i_meas = arrs[:5]
-    follower = _new(ArmSignals)
-    follower.pos, follower.vel, follower.tau, follower.i_cmd, follower.i_meas = arrs[5:]
+    base = mt.end(4)
+    leader = _new(_WireArmSignals)
+    leader._buf, leader._base, leader._side = b, base, lay.sides[0]
+    follower = _new(_WireArmSignals)
+    follower._buf, follower._base, follower._side = b, base, lay.sides[1]
+    # Filled slot by slot rather than through the dataclass's keyword __init__ (every field is set here and
+    # none has a __post_init__): with cold caches that halves the cost of building the object.
     out = _new(JointStateBlock)
-    out.seq, out.t_ns, out.rig, out.arm, out.joints = seq, t_ns, rig, arm, list(joints)
-    out.first_tick, out.n, out.dt_ns, out.mode, out.faults = first_tick, n, dt_ns, mode, []
+    out.seq, out.t_ns, out.rig, out.arm, out.joints = seq, t_ns, lay.rig, lay.arm, list(lay.joints)
+    out.first_tick, out.n, out.dt_ns, out.mode, out.faults = first_tick, lay.n, dt_ns, lay.mode, []
     out.leader, out.follower = leader, follower
     return out
+
+
+_unpack = msgpack.unpackb  # one msgpack int: 1 to 9 bytes the regex has already delimited
 
 
 _new = object.__new__

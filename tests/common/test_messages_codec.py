@@ -125,9 +125,9 @@ def test_state_block_fast_path_agrees_with_the_generic_path(block):
     obj = msgpack.unpackb(generic_bytes)
     fast, generic = m._state_from_wire_fast(obj), m._from_wire_generic(obj, m.JointStateBlock)
     assert fast is not None
-    m._learn_ident(block.rig, block.arm, tuple(block.joints))
-    from_bytes = m._state_from_bytes_fast(generic_bytes)
-    # the byte-level decoder leaves blocks with faults to the map-level path
+    m._learn_layout(block.rig, block.arm, tuple(block.joints), block.n, block.mode)
+    from_bytes = m._state_from_bytes_rx(generic_bytes)
+    # the one-regex decoder leaves blocks with faults to the map-level path
     assert (from_bytes is None) == bool(block.faults)
     for name in block.__dataclass_fields__:
         assert _same(getattr(fast, name), getattr(generic, name)), name
@@ -201,7 +201,7 @@ def test_state_block_bytes_are_decoded_without_msgpack_and_stay_read_only():
     data = m.encode(_block())
     first = m.decode(data)
     second = m.decode(data)
-    assert m._state_from_bytes_fast(data) is not None  # the byte-level path is the one in use
+    assert m._state_from_bytes_rx(data) is not None  # the one-regex path is the one in use
     for out in (first, second):
         arr = out.follower.i_meas
         assert not arr.flags.writeable and arr.base is data  # a view of the received bytes themselves
@@ -447,3 +447,23 @@ def test_state_block_with_non_contiguous_arrays_encodes_like_the_generic_path():
     out = m.decode(data)
     assert np.array_equal(out.leader.vel, block.leader.vel)
     assert np.array_equal(out.follower.tau, block.follower.tau)
+
+
+def test_decoded_state_signals_are_lazy_views_that_copy_pickle_and_assign_like_plain_ones():
+    import copy
+    import pickle
+
+    block = _block()
+    data = m.encode(block)
+    out = m.decode(data)
+    assert isinstance(out.follower, m.ArmSignals)
+    restored = pickle.loads(pickle.dumps(out))
+    for got in (out, restored, copy.deepcopy(out)):
+        for s in m.SIGNALS:
+            assert np.array_equal(getattr(got.leader, s), getattr(block.leader, s))
+            assert np.array_equal(getattr(got.follower, s), getattr(block.follower, s))
+    out.follower.pos = np.zeros((10, 7))  # a consumer may replace a signal like any dataclass field
+    assert not out.follower.pos.any() and np.array_equal(out.follower.vel, block.follower.vel)
+    with pytest.raises(AttributeError):
+        out.follower.nonexistent  # noqa: B018 - a missing name still raises
+    assert m.encode(m.decode(data)) == data  # a decoded block re-encodes on the template path, byte-identical
