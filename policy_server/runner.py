@@ -96,9 +96,12 @@ class PolicyRunner:
         """One observation -> one chunk. Raises ObservationError if obs does not match the checkpoint."""
         return self.predict_batch([obs])[0]
 
-    def predict_batch(self, observations: Sequence[Observation]) -> list[PolicyChunk]:
-        """Several observations (e.g. of several rigs) in one forward."""
-        for obs in observations:
+    def predict_batch(
+        self, observations: Sequence[Observation], *, checked: bool = False
+    ) -> list[PolicyChunk]:
+        """Several observations (e.g. of several rigs) in one forward. checked=True: the caller has just
+        run check() on each (the server does, to reject rigs one by one) and the check is not repeated."""
+        for obs in [] if checked else observations:
             reason = check(obs, self.cfg)
             if reason is not None:
                 raise ObservationError(f"observation rejected: {reason}")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -31,7 +32,7 @@ import numpy as np
 from common import keys
 from common.messages import ActionChunk, CameraFrame, JointStateBlock, Status
 from common.transport import TypedPublisher, TypedSubscriber, declare_status, declare_token
-from policy_server.observation import ArmObservation, Observation
+from policy_server.observation import ASPECT_TOLERANCE, ArmObservation, Observation
 from policy_server.runner import PolicyChunk, PolicyRunner
 
 log = logging.getLogger("policy_server")
@@ -61,10 +62,15 @@ def decode_image(frame: CameraFrame, target_hw: tuple[int, int] | None = None) -
 
     With target_hw, a JPEG is decoded at 1/2, 1/4 or 1/8 scale (libjpeg scales in the DCT domain, several
     times cheaper than a full decode) when that still leaves at least the model's size: a 640x360 frame for a
-    112x64 model decodes straight to 160x90. The model resizes the rest of the way."""
-    if frame.encoding == "raw_rgb8":
-        return np.frombuffer(frame.data, dtype=np.uint8).reshape(frame.height, frame.width, 3)
+    112x64 model decodes straight to 160x90. A frame of the model's aspect ratio is then resized to exactly
+    target_hw here, on the decoder thread, as the dataset does for training (area interpolation), so the
+    inference path only stacks the images; a frame of another aspect is returned unresized, for the
+    observation check to reject with its real size."""
     import cv2
+
+    if frame.encoding == "raw_rgb8":
+        rgb = np.frombuffer(frame.data, dtype=np.uint8).reshape(frame.height, frame.width, 3)
+        return _fit(rgb, target_hw, cv2) if target_hw is not None else rgb
 
     factor = 1
     if target_hw is not None and frame.encoding == "jpeg":
@@ -82,7 +88,20 @@ def decode_image(frame: CameraFrame, target_hw: tuple[int, int] | None = None) -
             f"decoded {bgr.shape[1] * factor}x{bgr.shape[0] * factor}, header says "
             f"{frame.width}x{frame.height}"
         )
+    if target_hw is not None:
+        bgr = _fit(bgr, target_hw, cv2)  # resize before the colour conversion: fewer pixels to convert
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _fit(img: np.ndarray, target_hw: tuple[int, int], cv2: Any) -> np.ndarray:
+    """img resized to target_hw (area interpolation) when its aspect ratio is the model's; else unchanged."""
+    h, w = target_hw
+    if img.shape[:2] == (h, w):
+        return img
+    want = w / h
+    if abs(img.shape[1] / img.shape[0] - want) / want > ASPECT_TOLERANCE:
+        return img
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
 
 
 @dataclass
@@ -177,8 +196,16 @@ class PolicyServer:
             self._entities.append(declare_status(session, keys.status(r, SERVICE), self._status_fn(rs)))
         self._subs = [e for e in self._entities if isinstance(e, TypedSubscriber)]
         self._tokens: list[Any] = []
-        self._decoder = threading.Thread(target=self._decode_loop, name="policy-frame-decoder", daemon=True)
-        self._decoder.start()
+        # One decoder per camera stream, up to the core count: the cameras of one observation arrive
+        # together, and OpenCV decodes without the GIL, so they decode side by side instead of in a queue
+        # (two 640x360 JPEGs: ~0.6 ms instead of ~1.2 ms before the forward can start, on this 2-core VM).
+        n_dec = max(1, min(len(self.rigs) * len(self.cfg.cameras), os.cpu_count() or 1))
+        self._decoders = [
+            threading.Thread(target=self._decode_loop, name=f"policy-frame-decoder-{i}", daemon=True)
+            for i in range(n_dec)
+        ]
+        for t in self._decoders:
+            t.start()
 
     # --- Zenoh callbacks: check cheaply and store; never infer or publish here ---
     def _state_cb(self, rs: RigState, arm: str):
@@ -287,7 +314,9 @@ class PolicyServer:
             rs.reject(f"camera {cam!r}: {exc}")
             img = None
         with self._decode_cond:
-            rs.decoded[cam] = (f.t_ns, img)
+            done = rs.decoded.get(cam)
+            if done is None or done[0] <= f.t_ns:  # two decoders may finish one camera out of order
+                rs.decoded[cam] = (f.t_ns, img)
             self._decode_cond.notify_all()
         return img
 
@@ -295,7 +324,8 @@ class PolicyServer:
         with self._decode_cond:
             self._closing = True
             self._decode_cond.notify_all()
-        self._decoder.join(timeout=2.0)
+        for t in self._decoders:
+            t.join(timeout=2.0)
         for t in self._tokens:
             with contextlib.suppress(Exception):  # already closed with the session
                 t.undeclare()
@@ -384,7 +414,7 @@ class PolicyServer:
             return 0
         t = time.perf_counter()
         try:
-            chunks = self.runner.predict_batch([o for _, o, _ in due])
+            chunks = self.runner.predict_batch([o for _, o, _ in due], checked=True)
         except Exception as exc:  # noqa: BLE001 - a failing forward is counted and reported, never fatal
             log.exception("inference failed")
             for rs, obs, _ in due:
