@@ -888,6 +888,9 @@ class _RxLayout:
 
 
 _RX_LAYOUTS: dict[tuple[Any, ...], _RxLayout] = {}
+# A block of no recent layout is tried against every known one before the map-level path takes it, so the
+# set stays small (a deployment has rigs x arms x modes of them, a few dozen at most).
+_RX_MAX_LAYOUTS = 256
 _rx_recent: list[_RxLayout] = []  # most recently matched first; a subscriber usually sees one layout
 
 
@@ -908,7 +911,7 @@ def _learn_layout(rig: str, arm: str, joints: tuple[str, ...], n: int, mode: str
         pos += len(tail)
         offsets[k // len(SIGNALS)][SIGNALS[k % len(SIGNALS)]] = pos
         pos += nbytes
-    if len(_RX_LAYOUTS) > _CACHE_MAX:
+    if len(_RX_LAYOUTS) >= _RX_MAX_LAYOUTS:
         _RX_LAYOUTS.clear()
         _rx_recent.clear()
     shape = (n, len(joints))
