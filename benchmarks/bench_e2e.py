@@ -10,6 +10,10 @@ Three processes on loopback Zenoh (scouting off, a free port):
   arrival (same host, same CLOCK_REALTIME).
 The figure is median(observation -> chunk at the arm) - median(model forward), the model time read from the
 server's status queryable. Target (DESIGN.md 10): <= 3 ms on loopback. Noisy on this shared VM: medians only.
+
+It runs twice, side by side: the server as deployed (holding the CPU wake-up latency at 0 µs through PM QoS,
+common/realtime.py) and the server with `--wake-latency-us -1` (the kernel's default idle states), because on
+a VM a halted vCPU wakes into cold caches and that shows up in every stage of the path.
 """
 
 from __future__ import annotations
@@ -71,14 +75,28 @@ def _tiny_checkpoint(folder: Path) -> Path:
 
 
 def bench(checkpoint: Path | None, seconds: float, threads: int) -> None:
+    with tempfile.TemporaryDirectory(prefix="bench_e2e_") as tmp:
+        ckpt = checkpoint or _tiny_checkpoint(Path(tmp))
+        rows = []
+        for label, wake in (("kernel default idle (--wake-latency-us -1)", -1),
+                            ("as deployed: wake-latency hold 0 us", 0)):
+            rows.append((label, *_bench_once(ckpt, seconds, threads, wake, label)))
+    print_table(
+        "end to end: side by side (same checkpoint, same load)",
+        ["server", "obs -> chunk ms", "model ms", "e2e minus model ms", "target", "verdict"],
+        [(label, f"{e2e:.2f}", f"{model:.2f}", f"{e2e - model:.2f}", "<= 3.00",
+          "ok" if e2e - model <= 3.0 else "OVER") for label, e2e, model in rows],
+    )
+
+
+def _bench_once(ckpt: Path, seconds: float, threads: int, wake_us: int, label: str) -> tuple[float, float]:
+    """One pass; prints its table and returns (median obs -> chunk ms, median model forward ms)."""
     import cv2
 
     from common import keys
     from common.messages import ArmSignals, CameraFrame, JointStateBlock
     from common.transport import TransportConfig, TypedPublisher, alive_now, open_session, query_status
 
-    tmp = tempfile.TemporaryDirectory(prefix="bench_e2e_")
-    ckpt = checkpoint or _tiny_checkpoint(Path(tmp.name))
     port = _free_port()
     ep = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
@@ -170,7 +188,6 @@ def bench(checkpoint: Path | None, seconds: float, threads: int) -> None:
                         p.wait(10)
                     except subprocess.TimeoutExpired:
                         p.kill()
-            tmp.cleanup()
     st = status[0] if status else None
     model = st.stats.get("model_ms_median", float("nan")) if st else float("nan")
     predict = st.stats.get("infer_ms_median", float("nan")) if st else float("nan")
@@ -184,15 +201,18 @@ def bench(checkpoint: Path | None, seconds: float, threads: int) -> None:
         ],
         ["model forward (server status)", st.counters.get("inferences", 0) if st else 0, f"{model:.2f}", ""],
         ["predict incl. preprocessing", "", f"{predict:.2f}", ""],
+        ["state arrival -> chunk published (server)", "",
+         f"{st.stats.get('state_to_chunk_ms_median', float('nan')):.2f}" if st else "-", ""],
         ["e2e minus model (target <= 3 ms)", "", f"{med - model:.2f}", ""],
     ]
     print_table(
-        f"end to end on loopback, tiny model, 2 JPEG cameras 640x360, {sent} observations at 100 Hz",
+        f"end to end [{label}]: loopback, tiny model, 2 JPEG cameras 640x360, {sent} observations at 100 Hz",
         ["what", "n", "median ms", "p90 ms"],
         rows,
     )
     if st:
         print(f"server counters: {st.counters}")
+    return med, model
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
