@@ -156,21 +156,27 @@ def run(args: argparse.Namespace) -> int:
     verdict = "ok" if total <= STATE_TARGET_US else "OVER"
     print(f"state block codec overhead {total:.1f} us (target <= {STATE_TARGET_US:.0f} us): {verdict}")
     if args.idle_calls > 0:
+        from common.realtime import hold_wake_latency, release_wake_latency
+
         msg = sample_messages(args.joints)["JointStateBlock"]
         data = m.encode(msg)
-        enc = time_after_idle(lambda: m.encode(msg), 0.01, args.idle_calls) * 1e6
-        dec = time_after_idle(lambda: m.decode(data, type(msg)), 0.01, args.idle_calls) * 1e6
+        idle_rows = []
+        for held in (False, True):
+            if held and not hold_wake_latency(0):
+                break  # not permitted (needs write access to /dev/cpu_dma_latency): one row only
+            try:
+                enc = time_after_idle(lambda: m.encode(msg), 0.01, args.idle_calls) * 1e6
+                dec = time_after_idle(lambda: m.decode(data, type(msg)), 0.01, args.idle_calls) * 1e6
+            finally:
+                if held:
+                    release_wake_latency()
+            idle_rows.append((
+                "wake-latency hold 0 us (PM QoS)" if held else "kernel default idle",
+                f"{enc:.1f}", f"{dec:.1f}", f"{enc + dec:.1f}", f"{(enc + dec) / total:.1f}x",
+            ))
         print_table(
-            "state block after 10 ms idle (each call follows a sleep, as at 100 messages/s)",
-            ["message", "encode us", "decode us", "total us", "vs hot loop"],
-            [
-                (
-                    "JointStateBlock",
-                    f"{enc:.1f}",
-                    f"{dec:.1f}",
-                    f"{enc + dec:.1f}",
-                    f"{(enc + dec) / total:.1f}x",
-                )
-            ],
+            "state block after 10 ms idle (each call follows a sleep, as at 100 messages/s), side by side",
+            ["idle states", "encode us", "decode us", "total us", "vs hot loop"],
+            idle_rows,
         )
     return 0
