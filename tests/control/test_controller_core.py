@@ -198,3 +198,72 @@ def test_limiter_pushes_back_past_the_velocity_limit(omx_cfg):
     cur = np.full((2, 5), 50.0)
     lim.clip_current(cur)
     assert np.allclose(cur, omx_cfg.array("current_limit"))
+
+
+def _force_first(cfg, band: float, soft: float, joint: str = "gripper"):  # noqa: ANN001, ANN202
+    j = cfg.joints.index(joint)
+    gains = list(cfg.gains)
+    gains[j] = dataclasses.replace(gains[j], auto_band=band, auto_soft=soft)
+    return dataclasses.replace(cfg, gains=tuple(gains)), j
+
+
+def test_force_first_softens_position_coupling_only_inside_the_band(omx_cfg):
+    """Follower torque reference vs the gripper's reference-angle offset: slope auto_soft*J_n/2*Kp inside
+    +-auto_band, J_n/2*Kp beyond, continuous at the edge; other joints and auto_band 0 keep the plain law."""
+    cfg, g = _force_first(omx_cfg, band=0.1, soft=0.1)
+    fp = np.array([0.1, -0.2, 0.3, 0.2, 0.0])
+    zeros = np.zeros(5)
+
+    def tau_ref(c, offset: float) -> np.ndarray:  # noqa: ANN001
+        ctl = PairController(c)
+        _step_n(ctl, 5, fp, zeros, fp, zeros)  # observers at rest on these positions
+        ctl.set_mode("autonomous")
+        ref = fp.copy()
+        ref[g] -= offset  # reference more closed than the follower by `offset`
+        ref[0] += offset  # and an offset on j1, which is not force-first
+        ctl.set_reference(ref, zeros, np.zeros(5))
+        ctl.step(fp, zeros, fp, zeros)
+        return ctl.tau_ref[1].copy()
+
+    plain = {d: tau_ref(omx_cfg, d) for d in (0.0, 0.05, 0.1, 0.2)}
+    soft = {d: tau_ref(cfg, d) for d in (0.0, 0.05, 0.1, 0.2)}
+    gain = omx_cfg.array("j_n")[g] / 2 * omx_cfg.array("kp")[g]  # N*m/rad of the plain law
+    slope_plain = (plain[0.05][g] - plain[0.0][g]) / 0.05
+    slope_in = (soft[0.05][g] - soft[0.0][g]) / 0.05
+    slope_out = (soft[0.2][g] - soft[0.1][g]) / 0.1
+    assert slope_plain == pytest.approx(-gain, rel=1e-6)
+    assert slope_in == pytest.approx(0.1 * slope_plain, rel=1e-6)
+    assert slope_out == pytest.approx(slope_plain, rel=1e-6)
+    assert soft[0.1][g] == pytest.approx(0.1 * plain[0.1][g], rel=1e-6)  # continuous at the band edge
+    for d in plain:  # j1 has no band: the same law in both configs
+        assert soft[d][0] == pytest.approx(plain[d][0], rel=1e-9)
+
+
+def test_force_first_tick_allocates_nothing(omx_cfg):
+    cfg, _ = _force_first(omx_cfg, band=0.1, soft=0.1)
+    ctl = PairController(cfg)
+    rng = np.random.default_rng(1)
+    lp, fp = rng.normal(0, 0.1, 5), rng.normal(0, 0.1, 5)
+    lc, fc = rng.normal(0, 0.1, 5), rng.normal(0, 0.1, 5)
+    ctl.set_mode("autonomous")
+    _step_n(ctl, 60, lp, lc, fp, fc)
+    tracemalloc.start()
+    peak = 0
+    for _ in range(100):
+        tracemalloc.reset_peak()
+        before, _ = tracemalloc.get_traced_memory()
+        ctl.step(lp, lc, fp, fc)
+        peak = max(peak, tracemalloc.get_traced_memory()[1] - before)
+    tracemalloc.stop()
+    assert peak < 250, f"a force-first tick allocated up to {peak} B"
+
+
+def test_force_first_fields_are_checked(tmp_path, omx_cfg):
+    text = Path(omx_cfg.source).read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("[joints.gripper]\n", "[joints.gripper]\nauto_soft = 1.5\n"))
+    with pytest.raises(ConfigError, match="joints.gripper.auto_soft"):
+        load_robot_config(bad)
+    bad.write_text(text.replace("[joints.gripper]\n", "[joints.gripper]\nauto_band = -0.1\n"))
+    with pytest.raises(ConfigError, match="joints.gripper.auto_band"):
+        load_robot_config(bad)

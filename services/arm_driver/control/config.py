@@ -51,6 +51,11 @@ class JointGains:
     pos_max: float = math.pi  # rad
     hold_kp: float = 400.0  # hold / unilateral position gain, (rad/s)^2
     hold_kd: float = 40.0  # hold / unilateral velocity gain, 1/s
+    # Force-first position coupling in autonomous/replay (the bilateral follower law with a predicted leader):
+    # inside +-auto_band rad of the reference the position gain is auto_soft * kp, outside it kp again (the
+    # force is still tracked; position only bounds it). auto_band 0 is the plain 4ch law. See pair.py.
+    auto_band: float = 0.0  # rad
+    auto_soft: float = 1.0  # fraction of kp inside the band, in [0, 1]
 
 
 @dataclass
@@ -128,7 +133,7 @@ def _validate(cfg: RobotConfig) -> None:
     if cfg.compensation not in COMPENSATIONS:
         raise ConfigError(f, "robot.compensation", f"unknown {cfg.compensation!r}", ", ".join(COMPENSATIONS))
     positive = ("g_v", "g_dob", "g_rfob", "j_n", "k_t", "current_limit", "vel_limit", "friction_eps")
-    nonneg = ("kp", "kd", "kf", "fc", "fv", "hold_kp", "hold_kd")
+    nonneg = ("kp", "kd", "kf", "fc", "fv", "hold_kp", "hold_kd", "auto_band")
     for name, g in zip(cfg.joints, cfg.gains, strict=True):
         for k in positive:
             if getattr(g, k) <= 0.0:
@@ -136,6 +141,8 @@ def _validate(cfg: RobotConfig) -> None:
         for k in nonneg:
             if getattr(g, k) < 0.0:
                 raise ConfigError(f, f"joints.{name}.{k}", f"must be >= 0, got {getattr(g, k)}")
+        if not 0.0 <= g.auto_soft <= 1.0:
+            raise ConfigError(f, f"joints.{name}.auto_soft", f"must be in [0, 1], got {g.auto_soft}")
         if g.pos_min >= g.pos_max:
             raise ConfigError(f, f"joints.{name}.pos_min",
                               f"must be below pos_max ({g.pos_min} >= {g.pos_max})")

@@ -7,7 +7,15 @@ Each tick runs named phases on both arms at once (row 0 leader, row 1 follower):
 Mode laws (DESIGN 5), with tau_ref = J_n * acceleration reference and u = Kp*(th_f - th_l) + Kd*(v_f - v_l):
     teleop      leader  J_n/2*u - Kf/2*(tau_l + tau_f);  follower -J_n/2*u - Kf/2*(tau_l + tau_f);  + DOB
     autonomous  follower as teleop with the reference (th^, v^, tau^) in place of the leader;
-                leader gravity compensation
+                leader gravity compensation. Force-first joints (auto_band > 0, e.g. the gripper): the
+                position error e = th_f - th^ enters u as e - (1 - auto_soft)*clip(e, +-auto_band), so within
+                the band the position gain is auto_soft*Kp and beyond it the slope is Kp again (continuous).
+                Why: with the leader replaced by a model, the plain law's J_n/2*Kp*e (about 1.7 N*m/rad on the
+                OMX gripper) turns a few hundredths of a radian of predicted-angle error into as much torque
+                as the whole predicted grip (~0.1-0.3 N*m), so the grip would follow the angle the model
+                guessed, not the force it predicted. In the 4ch law the leader's position is itself
+                force-driven; softening the coupling near the reference lets Kf/2*(tau^ + tau_f) set the
+                squeeze, with position as a bound against a runaway close or open.
     replay      as autonomous (the reference comes from a recorded episode)
     unilateral  follower J_n*(Kp_h*(th_l - th_f) + Kd_h*(v_l - v_f)) + DOB; leader gravity compensation.
                 With position_only=True in autonomous, the reference replaces th_l (position-only policies).
@@ -64,6 +72,10 @@ class PairController:
         self.model = MujocoModel(cfg, 2) if cfg.compensation == "model" else ParametricModel(cfg, 2)
         self.limiter = JointLimiter(cfg, 2)
         self.kp, self.kd, self.kf = cfg.array("kp"), cfg.array("kd"), cfg.array("kf")
+        self.auto_band = cfg.array("auto_band")
+        self._auto_lo = -self.auto_band  # made once: the tick must not allocate
+        self._auto_give = 1.0 - cfg.array("auto_soft")  # fraction of the in-band error the law ignores
+        self._auto_any = bool(np.any((self.auto_band > 0) & (self._auto_give > 0)))
         self.hold_kp, self.hold_kd = rows("hold_kp"), rows("hold_kd")
         self.k_t = rows("k_t")
         self.mode = "idle"
@@ -164,10 +176,16 @@ class PairController:
         return rv["out"]
 
     # -- phases --------
-    def _bilateral(self, lp: np.ndarray, lv: np.ndarray, lt: np.ndarray) -> None:
-        """4ch law into both rows of tau_ref, with (lp, lv, lt) as the leader's state."""
+    def _bilateral(self, lp: np.ndarray, lv: np.ndarray, lt: np.ndarray, force_first: bool = False) -> None:
+        """4ch law into both rows of tau_ref, with (lp, lv, lt) as the leader's state. force_first (a
+        predicted leader): soften the position error inside each joint's auto_band (module docstring)."""
         rv, u, w, f = self._rv, self._u, self._w, self._f
         np.subtract(rv["pos"][FOLLOWER], lp, out=u)
+        if force_first and self._auto_any:
+            np.minimum(u, self.auto_band, out=w)  # clip(u, -band, band) in two ufuncs: np.clip allocates
+            np.maximum(w, self._auto_lo, out=w)
+            w *= self._auto_give
+            u -= w
         u *= self.kp
         np.subtract(rv["vel"][FOLLOWER], lv, out=w)
         w *= self.kd
@@ -204,7 +222,7 @@ class PairController:
             if self.position_only:
                 self._pd(FOLLOWER, self.ref_pos, self.ref_vel)
             else:
-                self._bilateral(self.ref_pos, self.ref_vel, self.ref_tau)
+                self._bilateral(self.ref_pos, self.ref_vel, self.ref_tau, force_first=True)
             np.copyto(rv["ref"][LEADER], self._zeros)
         elif mode == "unilateral":
             self._pd(FOLLOWER, rv["pos"][LEADER], rv["vel"][LEADER])
