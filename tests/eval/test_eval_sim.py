@@ -163,3 +163,37 @@ def test_unknown_object_or_wrong_aspect_is_refused_before_any_episode(ckpt_biact
         ev.evaluate([str(ckpt_biact)], ["teapot"], 1, progress=False)
     with pytest.raises(BiactError, match=r"--render-size 480x640 has another aspect ratio"):
         ev.evaluate([str(ckpt_biact)], ["foam_ball"], 1, render_size=(480, 640), progress=False)
+
+
+def test_force_first_gripper_keeps_the_grip_when_the_predicted_angle_is_off(tmp_path) -> None:
+    """A model's angle error at the grasp, emulated: the teleop leader served as chunks with its gripper angle
+    0.1 rad more open while the hand is closed (the predicted torque untouched). The plain autonomous law
+    couples position at J_n/2*Kp (~1.7 N*m/rad on this gripper), so the squeeze follows the wrong angle; the
+    force-first law (auto_band, auto_soft on the gripper) keeps most of the predicted squeeze. Measured on
+    seed 0: true grip 0.28 N*m unperturbed; perturbed 0.05 (plain) vs 0.16 (band 0.06 rad, soft 0.2)."""
+    from pathlib import Path
+
+    from services.arm_driver.control import load_robot_config
+
+    text = Path(load_robot_config("omx").source).read_text()
+    ff = tmp_path / "omx_force_first.toml"
+    ff.write_text(text.replace("[joints.gripper]\n", "[joints.gripper]\nauto_band = 0.06\nauto_soft = 0.2\n"))
+    ep, _ = ev.teleop_episode("pick_place", "foam_ball", 0, ARM)
+
+    def grip(robot_config: str | None, offset: float) -> float:
+        rig = ev.EvalRig("pick_place", "foam_ball", ARM, robot_config=robot_config, render_size=(72, 128))
+        try:
+            pol = ev.ReplayPolicy(ep, ARM)
+            closed = pol._rows[:, 0, -1] < 0.2  # the leader's gripper shut on the ball (open is ~0.42 rad)
+            pol._rows[closed, 0, -1] += offset
+            r = rig.run_episode(pol, 0, label="perturbed", max_s=ep.duration_s + 1.0)
+            assert r.stages["pick"], r.failure
+            return -r.grip_tau_true  # the contact torque is negative while squeezing
+        finally:
+            rig.close()
+
+    exact = grip(None, 0.0)
+    plain, force_first = grip(None, 0.1), grip(str(ff), 0.1)
+    assert exact > 0.15
+    assert plain < 0.3 * exact, (plain, exact)
+    assert force_first > 0.4 * exact and force_first > 2.0 * plain, (force_first, plain, exact)
