@@ -71,6 +71,10 @@ class BiActConfig:
     lr_schedule: str = "constant"
     warmup_steps: int = 0
     lr_min_ratio: float = 0.1
+    # augmentation (training split only, samples.ChunkDataset): each camera's frame of a sample may be up to
+    # this many frames older than the one matched to its time, uniformly and independently per camera. A
+    # served observation can pair the newest state with an older frame of one camera (0 = off, as ACT)
+    frame_lag_max: int = 0
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(v) for v in self.image_size)  # JSON gives lists back
@@ -111,6 +115,8 @@ class BiActConfig:
             raise ValueError(f"lr_schedule={self.lr_schedule!r}: allowed {', '.join(LR_SCHEDULES)}")
         if self.warmup_steps < 0 or not 0.0 <= self.lr_min_ratio <= 1.0:
             raise ValueError("warmup_steps must be >= 0 and lr_min_ratio in [0, 1]")
+        if self.frame_lag_max < 0:
+            raise ValueError(f"frame_lag_max={self.frame_lag_max}: must be >= 0")
         if len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"cameras={self.cameras!r}: duplicate names")
         for j in self.joints:
@@ -127,8 +133,8 @@ class BiActConfig:
 
     @classmethod
     def tiny(cls, **overrides: Any) -> BiActConfig:
-        """Trains on a 2-core CPU in minutes: 64x112 images, d_model 64, k = 20, and a narrow ResNet18 (the
-        same
+        """Trains on a 2-core CPU in minutes: 64x112 images, d_model 64, k = 100 (the paper's 1 s chunk), and
+        a narrow ResNet18 (the same
         BasicBlock x [2,2,2,2] layout with 16 stem channels instead of 64, so 16/32/64/128 per stage, about
         0.7 M
         backbone parameters instead of 11 M; no ImageNet weights exist for that width, so it starts
@@ -136,7 +142,14 @@ class BiActConfig:
         base: dict[str, Any] = dict(
             preset="tiny",
             image_size=(64, 112),
-            chunk_size=20,
+            # k = 100 rows (1 s at 100 Hz), as in the paper, not 20. Measured on the 20 recordings of
+            # `biact demo` (seeds 0-19), 3000 steps, `biact eval --render-size 180x320` on foam_ball
+            # seeds 1000-1009 (all stages / 10): with temporal ensembling (m = 0.1 per chunk) and a new
+            # chunk every 10 rows, k = 20: 1, k = 50: 7, k = 100: 10 (and 20/20 on seeds 1000-1019);
+            # with the plain blend and a new chunk every k/2 rows, k = 20: 0/3, k = 50: 4, k = 100: 10.
+            # Short chunks hesitate at the ball: the state while the hand closes looks like the approach's,
+            # and a 0.2 s plan cannot carry the policy through that pause (ACT's argument for chunking).
+            chunk_size=100,
             d_model=64,
             n_heads=4,
             dim_feedforward=256,
@@ -161,6 +174,9 @@ class BiActConfig:
             warmup_steps=50,
             weight_decay=1e-4,
             batch_size=16,
+            # frame_lag_max stays 0 here. Tried 3 (100 ms at the demo's 30 Hz cameras), for frames that
+            # lag the state: same data and steps, `biact eval` 10/10 either way; `biact demo --checkpoint`
+            # 4/5 with it vs 5/5 without (the demo's live gap was its episode start, not stale frames).
         )
         base.update(overrides)
         return cls(**base)

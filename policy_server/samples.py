@@ -81,10 +81,15 @@ class ChunkDataset:
     the
     DABI phases of one file (they share the image arrays)."""
 
-    def __init__(self, episodes: Sequence[EpisodeLike], cfg: BiActConfig) -> None:
+    def __init__(self, episodes: Sequence[EpisodeLike], cfg: BiActConfig, *, augment: bool = False,
+                 seed: int = 0) -> None:
+        """augment (the training split): cfg.frame_lag_max frame lag per camera, drawn per sample from a
+        generator seeded with `seed` (so a run is reproducible); validation samples are never augmented."""
         check_episodes(episodes, cfg.cameras)
         self.cfg = cfg
         self.k = cfg.chunk_size
+        self.frame_lag_max = int(cfg.frame_lag_max) if augment else 0
+        self._rng = np.random.default_rng(seed)
         self.states = [rows_to_vector(ep.follower, cfg.in_fields).astype(np.float32) for ep in episodes]
         self.actions = [rows_to_vector(ep.leader, cfg.out_fields).astype(np.float32) for ep in episodes]
         resized: dict[int, np.ndarray] = {}
@@ -117,11 +122,19 @@ class ChunkDataset:
         pad[self.k - n_pad :] = True
         h, w = self.cfg.image_size
         imgs = (
-            np.stack([self.frames[e][c][self.frame_index[e][c][t]] for c in self.cfg.cameras])
+            np.stack([self.frames[e][c][self._frame(e, c, t)] for c in self.cfg.cameras])
             if self.cfg.cameras
             else np.zeros((0, h, w, 3), dtype=np.uint8)
         )
         return {"state": self.states[e][t], "images": imgs, "action": chunk, "action_is_pad": pad}
+
+    def _frame(self, e: int, cam: str, t: int) -> int:
+        """Index of the frame shown at step t: the matched one, or with augmentation one up to frame_lag_max
+        frames older (never before the episode's first frame)."""
+        i = int(self.frame_index[e][cam][t])
+        if self.frame_lag_max > 0:
+            i = max(0, i - int(self._rng.integers(0, self.frame_lag_max + 1)))
+        return i
 
     def batch(self, indices: Sequence[int]) -> dict[str, Any]:
         """Stacked numpy arrays for these sample indices (to_torch moves them)."""

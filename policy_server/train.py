@@ -268,7 +268,7 @@ def train(cfg: TrainConfig) -> CheckpointPath:
         )
     try:
         pcfg = build_policy_config(cfg, episodes)
-        train_ds = ChunkDataset(train_eps, pcfg)
+        train_ds = ChunkDataset(train_eps, pcfg, augment=True, seed=cfg.seed + rank)
         val_ds = ChunkDataset(val_eps, pcfg) if val_eps else None
     except ValueError as exc:
         raise BiactError(f"training data: {exc}") from exc

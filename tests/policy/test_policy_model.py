@@ -213,3 +213,36 @@ def test_tiny_preset_warms_up_then_decays_its_learning_rate(tmp_path, episodes):
     assert {"val_l1_pos", "val_l1_vel", "val_l1_tau", "val_pos_err"} <= set(val)
     assert val["val_l1"] == pytest.approx(np.mean([val["val_l1_pos"], val["val_l1_vel"], val["val_l1_tau"]]))
     assert 0.0 < val["val_pos_err"] < 10.0
+
+
+def test_frame_lag_augmentation_shows_older_frames_on_the_training_split_only():
+    """augment=True: each camera's frame is the matched one or up to frame_lag_max frames older, drawn
+    independently per camera, reproducibly per seed; augment=False (validation) always the matched one."""
+    from policy_server.samples import ChunkDataset
+
+    eps = make_episodes(1, steps=60, image_size=IMAGE)
+    for cam in eps[0].images:  # frame i is filled with the value i: the sample shows which frame it used
+        eps[0].images[cam] = np.repeat(np.arange(60, dtype=np.uint8), IMAGE[0] * IMAGE[1] * 3).reshape(
+            60, *IMAGE, 3
+        )
+    cfg = BiActConfig.tiny(image_size=IMAGE, chunk_size=4, frame_lag_max=3).with_robot(
+        arms=eps[0].arms, joints=eps[0].joints, cameras=sorted(eps[0].images)
+    )
+    assert len(cfg.cameras) == 2
+    val = ChunkDataset(eps, cfg)
+    # synthetic episodes match frame t to step t
+    assert all((val.sample(t)["images"][:, 0, 0, 0] == t).all() for t in range(len(val)))
+    shown = {t: [] for t in range(10, 50)}
+    train_ds = ChunkDataset(eps, cfg, augment=True, seed=3)
+    for _ in range(20):
+        for t in shown:
+            shown[t].append(train_ds.sample(t)["images"][:, 0, 0, 0].astype(int))
+    lags = np.array([[t - f for f in shown[t]] for t in shown])  # [t, draw, camera]
+    assert lags.min() == 0 and lags.max() == 3
+    assert set(np.unique(lags)) == {0, 1, 2, 3}
+    assert (lags[..., 0] != lags[..., 1]).mean() > 0.5  # the cameras lag independently
+    again = ChunkDataset(eps, cfg, augment=True, seed=3)
+    first = [again.sample(t)["images"][:, 0, 0, 0].astype(int) for t in shown]
+    assert all((a == s[0]).all() for a, s in zip(first, shown.values(), strict=True))
+    with pytest.raises(ValueError, match="frame_lag_max"):
+        BiActConfig.tiny(frame_lag_max=-1)
