@@ -6,8 +6,9 @@
                 the recorder writes one MCAP file per episode.
     2. train    a tiny Bi-ACT on those MCAP files (the dataset reads them back, DABI gives 10 phases each).
     3. evaluate `biact up` again, now with the policy server serving the checkpoint and the world in lockstep
-                (it waits for chunks, so the CPU's slowness does not change the outcome). Each autonomous
-                episode is scored by the task, stage by stage.
+                (it waits for chunks, so the CPU's slowness does not change the outcome). A new 1 s chunk
+                answers every 0.1 s pause and the arm driver averages the overlapping ones (ACT's temporal
+                ensembling, ENSEMBLE_M). Each autonomous episode is scored by the task, stage by stage.
     4. summary  episodes and their MCAP paths, the loss curve, and the stage success of both phases.
 
 Everything talks over real Zenoh on loopback; nothing is faked. The numbers it prints are what happened.
@@ -30,7 +31,7 @@ from pathlib import Path
 
 from common import keys
 from common.errors import BiactError
-from common.messages import Clock, EpisodeEvent
+from common.messages import Clock, Command, EpisodeEvent
 from common.transport import TransportConfig, TypedPublisher, TypedSubscriber, alive_now, open_session
 
 log = logging.getLogger("biact.demo")
@@ -38,6 +39,16 @@ log = logging.getLogger("biact.demo")
 RIG = "omx"
 ARM = "main"
 STAGES = ("pick", "move", "place")
+# ACT's temporal ensembling in the arm driver's chunk executor: every chunk that covers now is averaged with
+# weights exp(-m*i), oldest first. The lockstep world pauses every 0.1 s of sim time and the policy server
+# answers each pause, so a new 100-row chunk arrives every 10 rows and about ten overlap; m = 0.1 per chunk
+# is ACT's 0.01 per step. Measured with `biact eval --threshold 0.9` (a chunk every 10 rows, as here) on the
+# tiny k = 100 preset trained on the demo's 20 recordings: 20/20 full successes ensembled, 0/20 with the
+# plain takeover blend, which only ever executes the first 10 rows of each plan, the ones that lag most.
+ENSEMBLE_M = 0.1
+# sim seconds an autonomous episode holds at home between the scene's reset and the switch to autonomous
+# (RigClient.run_episode says why); the world runs unpaced while it holds, so this costs little wall time
+HOLD_BEFORE_AUTONOMOUS_S = 0.3
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -124,6 +135,7 @@ world_rate_hz = {camera_fps}
 [rigs.{RIG}.chunks]
 timeout_s = 0.3
 blend_s = 0.05
+ensemble_m = {ENSEMBLE_M}
 [rigs.{RIG}.arms.{ARM}]
 {cameras}
 [policy]
@@ -198,6 +210,7 @@ class RigClient:
     def __init__(self, endpoint: str) -> None:
         self.session = open_session(TransportConfig(connect=[endpoint]))
         self.events = TypedPublisher(self.session, keys.episode(RIG))
+        self.commands = TypedPublisher(self.session, keys.cmd(RIG))
         self._marks: list[EpisodeEvent] = []
         self._lock = threading.Lock()
         self.marks_sub = TypedSubscriber(
@@ -229,8 +242,13 @@ class RigClient:
         raise BiactError(f"services not alive after {timeout_s:.0f} s: {', '.join(missing)}")
 
     def _find_mark(self, episode: str, key: str) -> EpisodeEvent | None:
+        """The first mark of `episode` that carries `key` ({operator_done: 1}, {final: 1}, {failed: 1}) or
+        names it as the stage that latched ({stage: "place", tick})."""
         with self._lock:
-            return next((m for m in self._marks if m.episode == episode and key in m.meta), None)
+            for m in self._marks:
+                if m.episode == episode and (key in m.meta or m.meta.get("stage") == key):
+                    return m
+            return None
 
     def run_episode(
         self,
@@ -242,18 +260,38 @@ class RigClient:
         *,
         until: str,
         max_sim_s: float,
+        stop_on_failure: bool = False,
     ) -> EpisodeResult:
-        """Start an episode, wait for the mark `until` (or max_sim_s of sim time), stop, read the final."""
+        """Start an episode, wait for the mark `until` (or a failure mark, with stop_on_failure, or max_sim_s
+        of sim time), stop, read the final.
+
+        An autonomous episode starts in two steps, as an operator runs one on the rig: the start event resets
+        the scene with the arm holding its home pose, and a Command switches the arm to autonomous
+        HOLD_BEFORE_AUTONOMOUS_S of sim time later; max_sim_s counts from that switch. Why: entering
+        autonomous in the same tick as the reset made the lockstep world's first pause answerable by the
+        state block that went out just before the reset, so the policy server's first chunk was planned
+        from the previous episode's pose and images, and with ensembling that chunk (the oldest, the
+        heaviest) steered the first second (seen in the chunk stream: row 0 at j1 = 0.2 rad while the arm
+        stood at home, j1 = 0). After the hold, every observation the policy answers shows this episode."""
         t_wall = time.monotonic()
+        autonomous = mode == "autonomous"
         self.events.put(
             EpisodeEvent(
                 rig=RIG,
                 event="start",
                 episode=episode,
                 task="pick_place",
-                meta={"seed": seed, "object": obj, "mode": mode},
+                meta={"seed": seed, "object": obj, "mode": "hold" if autonomous else mode},
             )
         )
+        if autonomous:
+            t_sent = self.sim_time_s()
+            while self.sim_time_s() < t_sent + HOLD_BEFORE_AUTONOMOUS_S:
+                deployment.check()
+                if time.monotonic() - t_wall > 60:
+                    raise BiactError(f"episode {episode}: sim time stands still; see {deployment.log_path}")
+                time.sleep(0.01)
+            self.commands.put(Command(rig=RIG, mode="autonomous", reason=f"demo episode {episode}"))
         t_start = None
         while True:
             deployment.check()
@@ -262,6 +300,8 @@ class RigClient:
                 t_start = now
             if self._find_mark(episode, until) is not None:
                 break
+            if stop_on_failure and self._find_mark(episode, "failed") is not None:
+                break  # the task latched a failure (e.g. a drop outside the place area): nothing can follow
             if t_start is not None and now - t_start >= max_sim_s:
                 break
             if time.monotonic() - t_wall > 20 * max_sim_s + 60:
@@ -377,7 +417,15 @@ def evaluate(args: argparse.Namespace, out: Path, ckpt: Path, episodes: int) -> 
         recorder_dir=None,
         checkpoint=ckpt.resolve(),
         pace="lockstep",
-        operator="none",
+        # "scripted" only for the start state: the sim backend resets a scripted episode to the operator's
+        # home pose (sim.operators.reset_episode), where every demonstration began; with "none" the arm starts
+        # at the model's zero pose, which the policy never saw. The hand acts on the
+        # leader in teleop only (SimBackend._drive_leader), so in autonomous mode it does nothing: the
+        # follower moves on the policy's chunks alone, and the policy sees only the follower's state and the
+        # two camera images. Measured with one k = 100 checkpoint, 5 episodes: 1/5 full successes from the
+        # zero pose; from home 4/5 and 2/5 (two runs) with the reset race of RigClient.run_episode, 5/5
+        # without it.
+        operator="scripted",
         camera_fps=args.camera_fps,
         camera_size=_size(args.camera_size),
     )
@@ -395,6 +443,7 @@ def evaluate(args: argparse.Namespace, out: Path, ckpt: Path, episodes: int) -> 
                     args.object,
                     until="place",
                     max_sim_s=args.eval_seconds,
+                    stop_on_failure=True,
                 )
                 results.append(r)
                 _print_episode(r)
