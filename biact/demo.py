@@ -493,9 +493,11 @@ def run(args: argparse.Namespace) -> int:
         episodes, steps, eval_eps = 2, 150, 1
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    # Seconds, from runs on the 2-core VM: ~9 s per 8 s teleop episode (paced to real time), ~0.2 s per tiny
-    # training step with validation, ~0.7 s of wall per sim second in lockstep, plus service start-ups.
-    est = 40 + episodes * 9 + steps * 0.2 + eval_eps * (args.eval_seconds * 0.7 + 5) + 30
+    # Seconds, from runs on the 2-core VM: ~9.5 s per 8 s teleop episode (paced to real time), ~0.175 s per
+    # tiny (k = 100) training step with validation, an autonomous episode ~5.5 s when it places the ball in
+    # ~7.5 s of sim and ~10 s when it runs to eval_seconds, plus service start-ups. The default run took
+    # 12.4 min (20 episodes, 3000 steps, 5 autonomous episodes).
+    est = 30 + episodes * 9.5 + steps * 0.175 + eval_eps * (args.eval_seconds * 0.5 + 3) + 20
     print(
         f"biact demo: the whole loop on the loopback sim deployment (output in {out}/)\n"
         f"  1. record {episodes} scripted bilateral teleop episodes of '{args.object}' pick-place to MCAP\n"
