@@ -955,8 +955,8 @@ def _state_from_bytes_rx(b: bytes) -> JointStateBlock | None:
                 break
         else:
             return None
-    g1, g2, g3, g4 = mt.groups()
-    seq, t_ns, first_tick, dt_ns = _unpack(g1), _unpack(g2), _unpack(g3), _unpack(g4)
+    # the four ints as one msgpack array: one C call (msgpack's setup is what costs on a cold thread)
+    seq, t_ns, first_tick, dt_ns = _unpack(b"".join((b"\x94", *mt.groups())))
     if not _envelope_ok(seq, t_ns, first_tick, lay.n, dt_ns):
         return None
     base = mt.end(4)
