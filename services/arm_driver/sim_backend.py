@@ -211,6 +211,9 @@ class SimBackend:
             # an estopped pair stays off until an operator's Command re-arms it; an episode does not
             if not p.estopped and mode in ("teleop", "autonomous", "unilateral", "replay", "hold"):
                 driver.set_mode(p, mode, reason=f"episode {ev.episode}")
+            # The world was just reset: a chunk planned before (kept when the pair was autonomous already)
+            # answers a world that no longer exists, and must neither be executed nor release the gate.
+            p.executor.reset()
         self.episode = ev.episode or f"episode_{self.counters['episodes']}"
         self.episode_task = ev.task or self.rig.task
         self.episode_start_tick = driver.tick
@@ -289,6 +292,10 @@ class SimBackend:
         if tick % n != 0 or tick == self._lock_released_at:
             return
         if self._lock_released_at >= 0 and tick % every != 0:
+            return
+        if tick - n < self.episode_start_tick:
+            # the block that just went out still holds samples from before the episode's reset: a chunk
+            # answering it was planned in the old world. The first pause is one block into the episode.
             return
         # The block that just went out starts n ticks ago: a chunk answering it (or anything newer) releases.
         need = (tick - n) * TICK_NS

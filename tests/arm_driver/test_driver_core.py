@@ -274,6 +274,55 @@ def test_lockstep_world_waits_for_each_chunk(tmp_path) -> None:  # noqa: ANN001
         s.close()
 
 
+def test_lockstep_episode_reset_is_never_released_by_a_chunk_from_before_it(tmp_path) -> None:  # noqa: ANN001
+    import threading
+    import time
+
+    cfg = load_driver_config(driver_toml(tmp_path / "l.toml", pace="lockstep", task=""), "omx")
+    s = ArmDriverService.build(cfg)
+    d, b = s.driver, s.backend
+    p = d.pairs[0]
+    stop = threading.Event()
+    loop = threading.Thread(target=s.run, args=(stop,), daemon=True)
+
+    def parked(timeout: float = 5.0) -> int:
+        end = time.monotonic() + timeout
+        last = -1
+        while time.monotonic() < end:
+            t = d.tick
+            if t == last:
+                return t
+            last = t
+            time.sleep(0.15)
+        raise AssertionError("the world never paused")
+
+    def chunk(obs_tick: int) -> TimedChunk:
+        ref = np.zeros((200, 3, 5))
+        ref[:, 0, :] = p.fp
+        return TimedChunk(obs_tick * 1_000_000 + 10_000_000, 10_000_000, ref, False,
+                          obs_t_ns=obs_tick * 1_000_000)
+
+    loop.start()
+    try:
+        d.submit_command(Command(rig="omx", mode="autonomous"))
+        gate = parked()
+        p.executor.submit(chunk(gate - 10))  # the old episode runs on
+        gate = parked()
+        # a new autonomous episode resets the world; a chunk answering the last block before it arrives late
+        b.submit_event(EpisodeEvent(rig="omx", event="start", episode="e2", meta={"mode": "autonomous"}))
+        start = parked()
+        assert b.episode == "e2" and start >= b.episode_start_tick + 10  # one block into the episode
+        p.executor.submit(chunk(b.episode_start_tick - 1))  # planned before the reset
+        time.sleep(0.5)
+        assert d.tick == start and p.executor.newest_obs_t_ns() < b.episode_start_tick * 1_000_000
+        p.executor.submit(chunk(start - 10))  # answers the episode's own first block: released
+        assert parked() > start
+    finally:
+        stop.set()
+        loop.join(timeout=10)
+        s.close()
+
+
 def test_bimanual_one_world_two_pairs_and_commands_per_arm(tmp_path) -> None:  # noqa: ANN001
     path = driver_toml(tmp_path / "bi.toml", task="")
     path.write_text(
