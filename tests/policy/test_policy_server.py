@@ -102,11 +102,12 @@ def test_server_answers_observation_and_rejects_mismatch(server, tiny_ckpt, epis
     cam_pubs = {c: TypedPublisher(session, keys.camera(RIG, c)) for c in ("top", "wrist")}
 
     got = None
-    frame_t = []
+    frame_t, state_t = [], []
     for i in range(300):  # repeat until the server's subscriptions are matched and it has answered
         ts = T0 + i * 10_000_000
         ft = ts + 4_000_000  # frames at sample 4 of the block: the server must pick that sample's time
         frame_t.append(ft)
+        state_t.append(ts + 9_000_000)  # the block's last sample
         cam_pubs["top"].put(
             CameraFrame(
                 t_ns=ft,
@@ -140,7 +141,12 @@ def test_server_answers_observation_and_rejects_mismatch(server, tiny_ckpt, epis
     assert (
         got.joints == joints and got.fields == ["pos", "vel", "tau"] and got.rig == RIG and got.arm == "main"
     )
-    assert got.obs_t_ns in frame_t, "obs_t_ns must be the observation's (frame) time"
+    # The observation time is the newest frame's, or the newest state sample's when a frame has already
+    # arrived that is newer than every state sample (the next iteration's frames, published before its
+    # block): min(newest frame, newest state), so a frame is never matched with a state from its future.
+    assert got.obs_t_ns in frame_t or (got.obs_t_ns in state_t and got.obs_t_ns + 5_000_000 in frame_t), (
+        "obs_t_ns must be the observation's time"
+    )
     assert got.t0_ns == got.obs_t_ns + 10_000_000 and got.dt_ns == 10_000_000
     # the same observation in-process gives the same numbers (same checkpoint, same code path)
     runner = PolicyRunner(tiny_ckpt)
