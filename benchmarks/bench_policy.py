@@ -24,7 +24,7 @@ import numpy as np
 
 import policy_server  # noqa: F401  (sets OMP_WAIT_POLICY before torch first loads)
 from benchmarks._report import print_table
-from common.entry import standalone_main
+from common.entry import hw_size, standalone_main
 
 log = logging.getLogger("bench_policy")
 
@@ -159,18 +159,15 @@ def bench_training(device: str, presets: list[str], steps: int, n_cam: int) -> N
     )
 
 
-def _size(text: str) -> tuple[int, int]:
-    h, w = (int(v) for v in text.lower().split("x"))
-    return h, w
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     p.add_argument(
         "--iters", type=int, help="timed forwards per configuration (default: 3 on CPU, 200 on CUDA)"
     )
     p.add_argument("--cameras", type=int, nargs="+", default=[2, 4], help="camera counts (default 2 4)")
-    p.add_argument("--image-size", type=_size, default=(360, 640), help="HxW for inference (default 360x640)")
+    p.add_argument(
+        "--image-size", type=hw_size, default=(360, 640), help="HxW for inference (default 360x640)"
+    )
     p.add_argument("--compile", action="store_true", help="also time torch.compile (slow to build)")
     p.add_argument(
         "--train-steps", type=int, help="timed training steps per preset (default: 2 CPU, 20 CUDA)"

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common import keys
+from common.entry import hw_size
 from common.errors import BiactError
 from common.messages import Clock, Command, EpisodeEvent
 from common.transport import TransportConfig, TypedPublisher, TypedSubscriber, alive_now, open_session
@@ -59,7 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train-steps", type=int, default=3000, help="optimizer steps of the tiny Bi-ACT")
     p.add_argument("--eval-seconds", type=float, default=14.0, help="sim seconds per autonomous episode")
     p.add_argument("--camera-fps", type=int, default=30, help="sim camera rate (the paper's cameras: 100)")
-    p.add_argument("--camera-size", default="180x320", help="HxW the sim cameras render (default 180x320)")
+    p.add_argument(
+        "--camera-size", type=hw_size, default="180x320", help="HxW the sim cameras render (default 180x320)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (others follow)")
     p.add_argument("--quick", action="store_true", help="a 2-episode, 150-step smoke run (a few minutes)")
     p.add_argument(
@@ -363,7 +366,7 @@ def collect(args: argparse.Namespace, out: Path, episodes: int) -> list[EpisodeR
         pace="realtime",
         operator="scripted",
         camera_fps=args.camera_fps,
-        camera_size=_size(args.camera_size),
+        camera_size=args.camera_size,
     )
     results: list[EpisodeResult] = []
     with LiveDeployment(cfg, out / "services_collect.log") as dep:
@@ -427,7 +430,7 @@ def evaluate(args: argparse.Namespace, out: Path, ckpt: Path, episodes: int) -> 
         # without it.
         operator="scripted",
         camera_fps=args.camera_fps,
-        camera_size=_size(args.camera_size),
+        camera_size=args.camera_size,
     )
     results: list[EpisodeResult] = []
     with LiveDeployment(cfg, out / "services_eval.log") as dep:
@@ -450,14 +453,6 @@ def evaluate(args: argparse.Namespace, out: Path, ckpt: Path, episodes: int) -> 
         finally:
             client.close()
     return results
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError as exc:
-        raise BiactError(f"--camera-size: expected HxW such as 180x320, got {text!r}") from exc
-    return h, w
 
 
 def _rates(results: list[EpisodeResult]) -> dict[str, float]:

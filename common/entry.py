@@ -32,3 +32,14 @@ def standalone_main(
     except BiactError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def hw_size(text: str) -> tuple[int, int]:
+    """argparse type for an image size written HxW (e.g. 360x640): (H, W), both positive."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected HxW, e.g. 360x640") from None
+    if h <= 0 or w <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: both sides must be positive")
+    return h, w

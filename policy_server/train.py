@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from common.entry import standalone_main
+from common.entry import hw_size, standalone_main
 from common.errors import BiactError
 from policy_server.configuration_biact import PRESETS, BiActConfig
 from policy_server.variants import VARIANTS, get_variant
@@ -477,14 +477,6 @@ def _imagenet_consts():
 # --- CLI ---
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected HxW, e.g. 64x112") from None
-    return h, w
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--data", required=True, type=Path, help="folder of episode .mcap files (searched recursively)"
@@ -500,7 +492,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT/train_state")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default auto)")
-    p.add_argument("--image-size", type=_size, help="HxW the network sees (default: the preset's)")
+    p.add_argument("--image-size", type=hw_size, help="HxW the network sees (default: the preset's)")
     p.add_argument("--cameras", nargs="+", help="cameras to use (default: all in the episodes)")
     p.add_argument("--batch-size", type=int, help="override the preset's batch size")
     p.add_argument("--lr", type=float, help="override the preset's learning rate (backbone too)")

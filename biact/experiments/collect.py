@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from common.entry import hw_size
 from common.errors import BiactError, ConfigError
 
 log = logging.getLogger("biact.collect")
@@ -170,14 +171,6 @@ def _camera_names(model: Any) -> list[str]:
     return camera_names(model)
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected HxW, e.g. 360x640") from None
-    return h, w
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--objects", default="foam_ball,softball", metavar="A,B,...",
                         help="comma-separated objects, or 'all' (default foam_ball,softball: the paper's)")
@@ -187,7 +180,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/episodes"), metavar="DIR")
     parser.add_argument("--cameras", default=",".join(DEFAULT_CAMERAS), metavar="A,B",
                         help="cameras to record (default overhead,gripper)")
-    parser.add_argument("--image-size", type=_size, default=(360, 640), metavar="HxW",
+    parser.add_argument("--image-size", type=hw_size, default=(360, 640), metavar="HxW",
                         help="recorded frame size (default 360x640, as the sim camera service)")
     parser.add_argument("--fps", type=float, default=50.0, help="camera frames per second (default 50)")
     parser.add_argument("--rig", default="omx", help="rig name in the recorded keys (default omx)")

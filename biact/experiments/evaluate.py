@@ -47,6 +47,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from common.entry import hw_size
 from common.errors import BiactError, ConfigError
 
 log = logging.getLogger("biact.eval")
@@ -682,14 +683,6 @@ def write_results(path: Path, specs: Sequence[CheckpointSpec], results: Sequence
 # ------------------------------------------------------------------------------------------ CLI
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected HxW, e.g. 360x640") from None
-    return h, w
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", nargs="+", required=True, metavar="CKPT",
                         help="checkpoint folder(s) to compare side by side, or 'replay' (the scripted teleop "
@@ -716,7 +709,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threshold", type=float, default=0.5,
                         help="ask for a new chunk when fewer than this fraction of k rows are left (as the "
                              "policy server; default 0.5)")
-    parser.add_argument("--render-size", type=_size, default=DEFAULT_RENDER, metavar="HxW",
+    parser.add_argument("--render-size", type=hw_size, default=DEFAULT_RENDER, metavar="HxW",
                         help="size the cameras render at before the policy's resize (default 360x640, the "
                              "recording size)")
     parser.add_argument("--jpeg-quality", type=int, default=DEFAULT_JPEG, metavar="Q",
