@@ -228,6 +228,21 @@ def test_config_errors_name_file_field_and_allowed(tmp_path) -> None:  # noqa: A
     assert dataclasses.is_dataclass(load_driver_config(driver_toml(tmp_path / "ok.toml"), "omx"))
 
 
+def _parked(driver, timeout: float = 5.0) -> int:  # noqa: ANN001
+    """The tick a lockstep world waits at (it stops advancing)."""
+    import time
+
+    end = time.monotonic() + timeout
+    last = -1
+    while time.monotonic() < end:
+        t = driver.tick
+        if t == last:
+            return t
+        last = t
+        time.sleep(0.15)
+    raise AssertionError("the world never paused")
+
+
 def test_lockstep_world_waits_for_each_chunk(tmp_path) -> None:  # noqa: ANN001
     import threading
     import time
@@ -244,17 +259,8 @@ def test_lockstep_world_waits_for_each_chunk(tmp_path) -> None:  # noqa: ANN001
         assert d.tick > 300  # teleop/idle in lockstep: unpaced, faster than real time
         d.submit_command(Command(rig="omx", mode="autonomous"))
 
-        def parked(timeout: float = 5.0) -> int:
-            """The tick the world waits at (it stops advancing)."""
-            end = time.monotonic() + timeout
-            last = -1
-            while time.monotonic() < end:
-                t = d.tick
-                if t == last:
-                    return t
-                last = t
-                time.sleep(0.15)
-            raise AssertionError("the world never paused")
+        def parked() -> int:
+            return _parked(d)
 
         gate = parked()
         assert p.law == "hold" and gate % 10 == 0  # paused on a block boundary
@@ -285,16 +291,8 @@ def test_lockstep_episode_reset_is_never_released_by_a_chunk_from_before_it(tmp_
     stop = threading.Event()
     loop = threading.Thread(target=s.run, args=(stop,), daemon=True)
 
-    def parked(timeout: float = 5.0) -> int:
-        end = time.monotonic() + timeout
-        last = -1
-        while time.monotonic() < end:
-            t = d.tick
-            if t == last:
-                return t
-            last = t
-            time.sleep(0.15)
-        raise AssertionError("the world never paused")
+    def parked() -> int:
+        return _parked(d)
 
     def chunk(obs_tick: int) -> TimedChunk:
         ref = np.zeros((200, 3, 5))
