@@ -218,6 +218,17 @@ def test_baud_4_5_mbps(make_emulator, make_bus) -> None:
     _read(bus)
 
 
+def test_a_vanished_port_is_a_busfault_not_a_serial_exception(emulator, make_bus) -> None:
+    # the far end of the pty goes away mid-run, as when a U2D2 is unplugged
+    bus = make_bus(emulator.port, rx_timeout_ms=20.0, retries=1)
+    _read(bus)
+    emulator.stop()
+    with pytest.raises(BusFault):
+        for _ in range(5):
+            _read(bus)
+            bus.write_current(np.zeros(5))
+
+
 def test_io_on_a_closed_bus_is_a_busfault_not_a_crash(emulator, make_bus) -> None:
     bus = make_bus(emulator.port)
     bus.close()

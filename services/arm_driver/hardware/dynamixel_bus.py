@@ -21,6 +21,7 @@ from __future__ import annotations
 import atexit
 import logging
 import select
+import termios
 import time
 from collections.abc import Sequence
 
@@ -48,6 +49,9 @@ _RECORD = np.dtype([("err", "u1"), ("id", "u1"), ("cur", "<i2"), ("vel", "<i4"),
 assert _RECORD.itemsize == _SEG
 
 
+_PORT_ERRORS = (OSError, ValueError, termios.error)
+
+
 class DxlPortHandler(sdk.PortHandler):
     """The SDK's PortHandler with two policies changed: 4.5 Mbps is allowed (pyserial sets it as a custom
     rate; the SDK's own list stops at 4 M), and the status timeout is wire time + `rx_timeout_ms` instead of
@@ -64,11 +68,33 @@ class DxlPortHandler(sdk.PortHandler):
         # that the controller (and, on one machine, the emulator) needs. Sleep in select() until bytes arrive
         # or the packet timeout is due; the SDK's loop then sees the same data, sooner or at the same time.
         ser = self.ser
-        if self.wait_in_select and not ser.in_waiting:
-            remaining_s = (self.packet_timeout - self.getTimeSinceStart()) * 1e-3
-            if remaining_s > 0.0:
-                select.select((ser.fileno(),), (), (), remaining_s)
-        return ser.read(length)
+        try:
+            if self.wait_in_select and not ser.in_waiting:
+                remaining_s = (self.packet_timeout - self.getTimeSinceStart()) * 1e-3
+                if remaining_s > 0.0:
+                    select.select((ser.fileno(),), (), (), remaining_s)
+            return ser.read(length)
+        except _PORT_ERRORS as e:
+            raise self._lost(e) from e
+
+    def writePort(self, packet: list[int]) -> int:  # noqa: N802 (SDK name)
+        try:
+            return super().writePort(packet)
+        except _PORT_ERRORS as e:
+            raise self._lost(e) from e
+
+    def clearPort(self) -> None:  # noqa: N802 (SDK name)
+        try:
+            super().clearPort()
+        except _PORT_ERRORS as e:
+            raise self._lost(e) from e
+
+    def _lost(self, e: Exception) -> BusFault:
+        # An unplugged adapter or a closed port surfaces from pyserial as SerialException (an OSError),
+        # termios.error (flushing) or, on a closed descriptor, ValueError, from inside the SDK's packet loops.
+        # As a BusFault it reaches the driver's fault path (estop, torque off) instead of killing the control
+        # loop's thread.
+        return BusFault(f"{self.port_name}: serial I/O failed ({type(e).__name__}: {e}); adapter unplugged?")
 
     def getCFlagBaud(self, baudrate: int) -> int:  # noqa: N802 (SDK name)
         return baudrate if baudrate == 4_500_000 else super().getCFlagBaud(baudrate)
