@@ -17,15 +17,15 @@ shows up at the publisher instead of as a counter on every receiver.
 Each field has one codec object with two methods, `norm` (python value -> checked python value, used by
 encode) and `dec` (wire value -> python value, used by decode); cross-field rules (shapes against `joints`,
 `n`) run once per message on the checked values. The 1 kHz driver sends 100 state blocks/s, so the
-per-message path is kept to plain attribute access and type checks, and state blocks go through byte templates
-(see "State-block byte templates" below): encode+decode of a block costs ~15 µs in a hot loop, and what
-matters more on a shared CPU, ~90 µs instead of ~150 µs with cold caches.
+per-message path is kept to plain attribute access and type checks, and state blocks go through fixed wire
+layouts (see "State-block wire layouts" below): a couple of C calls each way, because on a shared CPU what a
+100 Hz service pays is the cold-cache cost of every step it takes after waking up.
 """
 
 from __future__ import annotations
 
 import math
-import re
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -609,9 +609,8 @@ def decode(data: bytes | bytearray | memoryview, expected: type | None = None) -
     Raises MessageError, and only MessageError, for any input that is not a valid v1 message."""
     # State blocks first, before any other dispatch: one call frame less on the 100 Hz path. The byte path
     # raises nothing (it returns None for anything it does not recognise, and _decode then decides).
-    if (type(data) is bytes and (expected is JointStateBlock or expected is None)
-            and len(data) <= MAX_MESSAGE_BYTES and data.startswith(_STATE_P0)):
-        fast = _state_from_bytes_rx(data)
+    if type(data) is bytes and (expected is JointStateBlock or expected is None):
+        fast = _state_from_bytes(data)
         if fast is not None:
             return fast
     try:
@@ -645,8 +644,8 @@ def _decode(data: bytes | bytearray | memoryview, expected: type | None) -> Any:
         raise MessageError("v", f"unsupported version {_short(version)} of {schema} (reads {cls.VERSION})")
     if cls is JointStateBlock:
         block = _state_from_wire_fast(obj) or _from_wire_generic(obj, cls)
-        # a valid block whose bytes were not recognised: learn its layout for the one-regex path
-        _learn_layout(block.rig, block.arm, tuple(block.joints), block.n, block.mode)
+        if not block.faults:  # a valid block in another layout: its sender's next ones may be fixed-layout
+            _state_layout((block.rig, block.arm, block.mode, block.n, *block.joints))
         return block
     return _from_wire_generic(obj, cls)
 
@@ -670,9 +669,9 @@ def _from_wire_generic(obj: dict[str, Any], cls: type) -> Any:
 # decode every one, so this one type gets straight-line code: the same rules as the generic path, checked
 # inline with no per-field calls, and validated names cached. Anything unusual (a numpy int, a non-contiguous
 # array, any invalid value) returns None and takes the generic path, which coerces or raises the precise
-# MessageError. tests/common/test_messages_codec.py checks the paths agree. The byte templates further down
-# are the first choice on both sides; the map-level decoder here serves blocks they do not recognise (the
-# first block of a new rig/arm/joints, blocks with faults).
+# MessageError. tests/common/test_messages_codec.py checks the paths agree. The fixed wire layouts further
+# down are the first choice on both sides; the map-level decoder here serves blocks they do not recognise
+# (the first block of a new rig/arm/joints, blocks with faults, other encoders' int widths).
 
 _F8 = DTYPES["<f8"]
 _OK_NAMES: set[str] = set()
@@ -751,178 +750,144 @@ def _state_from_wire_fast(obj: dict[str, Any]) -> JointStateBlock | None:
 
 
 # ----------------------------------------------------------------------------------------------------
-# State-block byte templates. Measured in the real pipeline (a subscriber process woken 100 times a second
-# on a shared CPU, caches cold), the dict-level fast path above still cost ~60 µs to encode and ~70 µs to
-# decode, against ~10 and ~20 µs in a hot loop: msgpack builds and walks 14 maps, 10 shape lists and 10
-# bins per block, and every one of those objects is a cache miss when the loop has just slept. But the
-# canonical encoding of a block is fixed bytes apart from four ints, the faults list and the ten data
-# bins, given (rig, arm, joints, n, mode). So both sides keep those constant stretches as byte strings:
-# encode is one b"".join (the arrays' own buffers go straight in: one copy), and decode compares the
-# stretches with startswith() and takes the arrays as read-only views of the received bytes (no copy at
-# all, and no msgpack objects). The bytes are exactly msgpack.packb() of the generic wire map (tested), and
-# anything that is not in the canonical layout (other key order, extra fields, non-empty faults on the
-# way in, an unknown header, int formats out of range) returns None and takes the generic path, which
-# accepts or rejects it exactly as before.
+# State-block wire layouts. A block's encoding is fixed bytes apart from its four envelope ints and its ten
+# data bins, given (rig, arm, mode, n, joints) and empty faults: every driver block but a faulted one. This
+# codec writes the four ints at fixed width (seq and first_tick as msgpack uint64, t_ns and dt_ns as int64;
+# still plain msgpack, which any reader decodes to the same map), so one such layout has one size and one
+# struct format, and both directions are a couple of C calls:
+# - encode: one Struct.pack for the header (constants and ints), one b"".join with the ten array buffers
+#   (the data is copied once, into the message);
+# - decode: one Struct.unpack_from returns every constant stretch and the four ints at once, skipping the
+#   bins; the stretches, as one tuple, find the layout in a dict (so equal bytes, or no layout at all), and
+#   the bins become read-only numpy views of the received bytes when a consumer first reads them.
+# Why: measured on this VM, a 100 Hz publisher or subscriber wakes with cold caches and then every Python
+# step and C call is a miss (an empty call costs ~14 µs, any C call ~10-20 µs more; bench codec's after-idle
+# table). The regex-and-msgpack byte path before this cost ~100 µs each way after 10 ms idle, the
+# template and map-level paths before that more. Blocks in another layout (non-empty faults, minimal-width
+# ints from another encoder or an older recording, another key order) take the map-level path, which
+# accepts or rejects them exactly as the rules say.
+
+_U64, _I64 = b"\xcf", b"\xd3"  # msgpack uint 64 / int 64 markers
+_STATE_DATA_MAX = 1 << 20  # bigger blocks (never the driver's) take the generic path
+_STATE_MAX_LAYOUTS = 256  # rigs x arms x modes x block sizes of a deployment: a few dozen at most
 
 
 def _pk(v: Any) -> bytes:
     return msgpack.packb(v, use_bin_type=True)
 
 
-# packb() builds a Packer per call; the per-message ints reuse one. Only ints go through it: packing an int
-# runs wholly in C under the GIL with no Python callbacks, so threads sharing it cannot interleave.
-_pk_int = msgpack.Packer(use_bin_type=True, autoreset=True).pack
-
-
 def _bin_header(nbytes: int) -> bytes:
     return _pk(bytes(nbytes))[:-nbytes] if nbytes else _pk(b"")
 
 
-_STATE_P0 = b"\x8e" + _pk("schema") + _pk(JointStateBlock.SCHEMA) + _pk("v") + _pk(JointStateBlock.VERSION) \
-    + _pk("seq")
-_STATE_P1 = _pk("t_ns")
-_STATE_N = _pk("n")
-_STATE_DT = _pk("dt_ns")
-_STATE_MODE = _pk("mode")
-_STATE_FAULTS = _pk("faults")
-_EMPTY_LIST = _pk([])
-
-# (rig, arm, joints tuple, n, mode) -> (ident, n_and_dt, mode_and_faults, tails) for encode, where ident is
-# rig..first_tick key, and tails the ten stretches before each data bin.
-_ENC_LAYOUTS: dict[tuple[Any, ...], tuple[bytes, bytes, bytes, tuple[bytes, ...]]] = {}
-# (n, j) -> the ten stretches before each data bin
-_TAILS: dict[tuple[int, int], tuple[bytes, ...]] = {}
-_FIRST_TICK_KEY = _pk("first_tick")
+@dataclass(frozen=True, slots=True)
+class _StateLayout:
+    key: tuple[Any, ...]  # (rig, arm, mode, n, *joints)
+    types: tuple[type, ...]  # exact types of (seq, t_ns, first_tick, dt_ns, *key)
+    shape: tuple[int, int]
+    pack: Callable[..., bytes]  # header Struct.pack(c0, seq, c1, t_ns, c2, first_tick, c3, dt_ns)
+    consts: tuple[bytes, ...]  # c0..c3, then the stretch before each of the ten bins
+    sides: tuple[tuple[dict[str, int], tuple[int, int]], ...]  # leader, follower: ({signal: offset}, shape)
 
 
-def _ident_bytes(rig: str, arm: str, joints: list[str] | tuple[str, ...]) -> bytes:
-    return _pk("rig") + _pk(rig) + _pk("arm") + _pk(arm) + _pk("joints") + _pk(list(joints)) + _FIRST_TICK_KEY
+# encode: key -> layout; decode: message size -> [(struct format, its unpack_from, {stretches: layout})]
+_STATE_ENC: dict[tuple[Any, ...], _StateLayout] = {}
+_StateGroup = tuple[str, Callable[[bytes], tuple[Any, ...]], dict[tuple[bytes, ...], _StateLayout]]
+_STATE_DEC: dict[int, list[_StateGroup]] = {}
 
 
-def _tails(n: int, j: int) -> tuple[bytes, ...]:
-    tails = _TAILS.get((n, j))
-    if tails is None:
-        arr = (b"\x83" + _pk("dtype") + _pk("<f8") + _pk("shape") + _pk([n, j]) + _pk("data")
-               + _bin_header(n * j * 8))
-        out = []
-        for side in ("leader", "follower"):
-            for k, s in enumerate(SIGNALS):
-                out.append((_pk(side) + b"\x85" if k == 0 else b"") + _pk(s) + arr)
-        tails = tuple(out)
-        if len(_TAILS) > _CACHE_MAX:
-            _TAILS.clear()
-        _TAILS[(n, j)] = tails
-    return tails
+def _state_layout(key: tuple[Any, ...]) -> _StateLayout | None:
+    """The layout of (rig, arm, mode, n, *joints), made and registered for both directions on first use;
+    None if the names, n or the size are not what a valid plain block has."""
+    lay = _STATE_ENC.get(key)
+    if lay is not None:
+        return lay
+    rig, arm, mode, n, *joints = key
+    if not (_name_ok(rig) and _name_ok(arm) and _name_ok(mode) and _joints_ok(joints)
+            and type(n) is int and 1 <= n <= 1_000_000):
+        return None
+    j = len(joints)
+    nbytes = n * j * 8
+    if 10 * nbytes > _STATE_DATA_MAX:
+        return None
+    c = (_pk("schema") + _pk(JointStateBlock.SCHEMA) + _pk("v") + _pk(JointStateBlock.VERSION) + _pk("seq"),
+         _pk("t_ns"), _pk("rig") + _pk(rig) + _pk("arm") + _pk(arm) + _pk("joints") + _pk(joints)
+         + _pk("first_tick"), _pk("n") + _pk(n) + _pk("dt_ns"))
+    consts = [b"\x8e" + c[0] + _U64, c[1] + _I64, c[2] + _U64, c[3] + _I64]
+    arr = b"\x83" + _pk("dtype") + _pk("<f8") + _pk("shape") + _pk([n, j]) + _pk("data") + _bin_header(nbytes)
+    stretches = []
+    for side in ("leader", "follower"):
+        for k, s in enumerate(SIGNALS):
+            stretches.append((_pk(side) + b"\x85" if k == 0 else b"") + _pk(s) + arr)
+    stretches[0] = _pk("mode") + _pk(mode) + _pk("faults") + _pk([]) + stretches[0]
+    consts += stretches
+    head = ">{}sQ{}sq{}sQ{}sq".format(*(len(x) for x in consts[:4]))
+    # "0s" after each bin keeps constants at the even positions of the unpacked tuple: v[::2] is all of them
+    body = "".join(f"{len(s)}s{nbytes}x0s" for s in stretches)[:-2]
+    fmt = head + body
+    header = struct.Struct(head)
+    offsets: tuple[dict[str, int], dict[str, int]] = ({}, {})
+    pos = header.size
+    for k, s in enumerate(stretches):
+        pos += len(s)
+        offsets[k // len(SIGNALS)][SIGNALS[k % len(SIGNALS)]] = pos
+        pos += nbytes
+    key = (rig, arm, mode, n, *joints)  # the validated values themselves (exact str and int)
+    lay = _StateLayout(key, (int, int, int, int, *map(type, key)), (n, j), header.pack, tuple(consts),
+                       ((offsets[0], (n, j)), (offsets[1], (n, j))))
+    if len(_STATE_ENC) >= _STATE_MAX_LAYOUTS:
+        _STATE_ENC.clear()
+        _STATE_DEC.clear()
+    _STATE_ENC[key] = lay
+    groups = _STATE_DEC.setdefault(pos, [])
+    for group_fmt, _unpack, by_consts in groups:
+        if group_fmt == fmt:  # same lengths everywhere (say mode teleop and replay): one unpack serves both
+            by_consts[lay.consts] = lay
+            break
+    else:
+        groups.append((fmt, struct.Struct(fmt).unpack_from, {lay.consts: lay}))
+    return lay
 
 
 def _state_bytes_fast(msg: JointStateBlock) -> bytes | None:
-    """The canonical encoding of a valid, plain state block, or None (the caller takes the generic path)."""
-    n, joints, mode, faults = msg.n, msg.joints, msg.mode, msg.faults
-    seq, t_ns, first_tick, dt_ns = msg.seq, msg.t_ns, msg.first_tick, msg.dt_ns
-    if not (_envelope_ok(seq, t_ns, first_tick, n, dt_ns) and type(joints) is list and _faults_ok(faults)):
+    """The fixed-layout encoding of a valid plain state block, or None (the caller takes the generic path)."""
+    joints, faults = msg.joints, msg.faults
+    if type(joints) is not list or type(faults) is not list or faults:
         return None
-    rig, arm = msg.rig, msg.arm
-    # exact str types: a str subclass (np.str_) would hit the cache by equality yet fail the generic rules
-    if not (type(rig) is str and type(arm) is str and type(mode) is str
-            and all(type(s) is str for s in joints)):
+    vals = (msg.seq, msg.t_ns, msg.first_tick, msg.dt_ns, msg.rig, msg.arm, msg.mode, msg.n, *joints)
+    try:
+        lay = _STATE_ENC.get(vals[4:]) or _state_layout(vals[4:])
+    except TypeError:  # an unhashable value: the generic path names the field
         return None
-    key = (rig, arm, tuple(joints), n, mode)
-    lay = _ENC_LAYOUTS.get(key)
-    if lay is None:
-        if not (_name_ok(rig) and _name_ok(arm) and _name_ok(mode) and _joints_ok(joints)):
-            return None
-        ident = _ident_bytes(rig, arm, key[2])
-        _learn_layout(rig, arm, key[2], n, mode)  # this process then decodes what it sends on the fast path
-        lay = (ident, _STATE_N + _pk(n) + _STATE_DT, _STATE_MODE + _pk(mode) + _STATE_FAULTS,
-               _tails(n, len(joints)))
-        if len(_ENC_LAYOUTS) > _CACHE_MAX:
-            _ENC_LAYOUTS.clear()
-        _ENC_LAYOUTS[key] = lay
-    shape = (n, len(joints))
+    # exact types: a bool or np.str_ equals its int or str in the dict, yet the generic rules refuse it
+    if lay is None or tuple(map(type, vals)) != lay.types or vals[3] < 1:
+        return None
     leader, follower = msg.leader, msg.follower
     if not (type(leader) in _PLAIN_SIGNALS and type(follower) in _PLAIN_SIGNALS):
         return None
     arrays = (leader.pos, leader.vel, leader.tau, leader.i_cmd, leader.i_meas,
               follower.pos, follower.vel, follower.tau, follower.i_cmd, follower.i_meas)
+    shape = lay.shape
     for a in arrays:
         if type(a) is not np.ndarray or a.dtype is not _F8 or a.shape != shape:
             return None
-    t = lay[3]
-    # bytes.join takes the arrays' buffers directly: the data is copied once, into the message. It refuses
-    # (TypeError) an array that is not C-contiguous, which then takes the generic path (it copies).
+    c = lay.consts
+    # bytes.join takes the arrays' buffers directly and refuses (TypeError) one that is not C-contiguous,
+    # which then takes the generic path (it copies); pack refuses (struct.error) an int out of its range.
     try:
         return b"".join((
-            _STATE_P0, _pk_int(seq), _STATE_P1, _pk_int(t_ns), lay[0], _pk_int(first_tick), lay[1],
-            _pk_int(dt_ns), lay[2], _pk(faults) if faults else _EMPTY_LIST,
-            t[0], arrays[0], t[1], arrays[1], t[2], arrays[2], t[3], arrays[3], t[4], arrays[4],
-            t[5], arrays[5], t[6], arrays[6], t[7], arrays[7], t[8], arrays[8], t[9], arrays[9],
+            lay.pack(c[0], vals[0], c[1], vals[1], c[2], vals[2], c[3], vals[3]),
+            c[4], arrays[0], c[5], arrays[1], c[6], arrays[2], c[7], arrays[3], c[8], arrays[4],
+            c[9], arrays[5], c[10], arrays[6], c[11], arrays[7], c[12], arrays[8], c[13], arrays[9],
         ))
-    except TypeError:
+    except (TypeError, struct.error):
         return None
-
-
-# Decoding goes one step further: per known layout (rig, arm, joints, n, mode; learned from a block that
-# passed the full validation, or from this process's own encoder) one compiled regular expression checks the
-# whole message in a single C call: every constant stretch byte for byte, each of the four ints in any msgpack
-# int format, each data bin at its exact length, and nothing after. Its four int groups are then unpacked and
-# range-checked (_envelope_ok). So a match means exactly what the generic path would accept, with the same
-# values. Measured on this VM, a subscriber woken 100 times a second: the byte-template walk above (30
-# startswith/int steps and ten ndarray constructions) cost ~55-70 µs in situ against ~9 µs in a hot loop;
-# the regex is ~1 µs hot and most of a wake-up's cold cost went with the Python steps. The ten arrays are
-# made on first access (_WireArmSignals), as read-only views of the received bytes: a consumer that reads
-# follower pos/vel/tau pays for three views, not ten.
-
-_MP_INT = rb"((?:[\x00-\x7f]|[\xe0-\xff]|[\xcc\xd0].|[\xcd\xd1]..|[\xce\xd2].{4}|[\xcf\xd3].{8}))"
-_RX_DATA_MAX = 1 << 20  # bigger blocks (never the driver's) take the map-level path
-
-
-@dataclass(frozen=True, slots=True)
-class _RxLayout:
-    rx: re.Pattern[bytes]
-    rig: str
-    arm: str
-    joints: tuple[str, ...]
-    n: int
-    mode: str
-    sides: tuple[tuple[dict[str, int], tuple[int, int]], ...]  # leader, follower: ({signal: offset}, shape)
-
-
-_RX_LAYOUTS: dict[tuple[Any, ...], _RxLayout] = {}
-# A block of no recent layout is tried against every known one before the map-level path takes it, so the
-# set stays small (a deployment has rigs x arms x modes of them, a few dozen at most).
-_RX_MAX_LAYOUTS = 256
-_rx_recent: list[_RxLayout] = []  # most recently matched first; a subscriber usually sees one layout
-
-
-def _learn_layout(rig: str, arm: str, joints: tuple[str, ...], n: int, mode: str) -> None:
-    """Compile the decoder's regex for a validated block layout (idempotent, bounded)."""
-    key = (rig, arm, joints, n, mode)
-    if key in _RX_LAYOUTS or n * len(joints) * 8 > _RX_DATA_MAX:
-        return
-    nbytes = n * len(joints) * 8
-    head = (re.escape(_STATE_P0) + _MP_INT + re.escape(_STATE_P1) + _MP_INT
-            + re.escape(_ident_bytes(rig, arm, joints)) + _MP_INT + re.escape(_STATE_N + _pk(n) + _STATE_DT)
-            + _MP_INT)
-    fixed = _STATE_MODE + _pk(mode) + _STATE_FAULTS + _EMPTY_LIST
-    body, pos = re.escape(fixed), len(fixed)
-    offsets: tuple[dict[str, int], dict[str, int]] = ({}, {})
-    for k, tail in enumerate(_tails(n, len(joints))):
-        body += re.escape(tail) + b".{%d}" % nbytes
-        pos += len(tail)
-        offsets[k // len(SIGNALS)][SIGNALS[k % len(SIGNALS)]] = pos
-        pos += nbytes
-    if len(_RX_LAYOUTS) >= _RX_MAX_LAYOUTS:
-        _RX_LAYOUTS.clear()
-        _rx_recent.clear()
-    shape = (n, len(joints))
-    _RX_LAYOUTS[key] = _RxLayout(re.compile(head + body, re.DOTALL), rig, arm, joints, n, mode,
-                                 ((offsets[0], shape), (offsets[1], shape)))
 
 
 class _WireArmSignals(ArmSignals):
     """ArmSignals decoded from bytes: each signal becomes a read-only view of the message on first access."""
 
-    __slots__ = ("_buf", "_base", "_side")  # the message, where its dt_ns int ends, (offsets, shape)
+    __slots__ = ("_buf", "_side")  # the message, ({signal: offset}, shape)
 
     def __getattr__(self, name: str) -> Any:
         # Only reached for an unset slot, i.e. a signal not looked at yet (or a genuinely missing name).
@@ -932,7 +897,7 @@ class _WireArmSignals(ArmSignals):
         off = offsets.get(name)
         if off is None:
             raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-        arr = np.ndarray(shape, _F8, self._buf, self._base + off)
+        arr = np.ndarray(shape, _F8, self._buf, off)
         setattr(self, name, arr)
         return arr
 
@@ -940,40 +905,32 @@ class _WireArmSignals(ArmSignals):
 _PLAIN_SIGNALS = (ArmSignals, _WireArmSignals)
 
 
-def _state_from_bytes_rx(b: bytes) -> JointStateBlock | None:
-    """A canonically laid-out state block of a known layout, decoded with one regex match; None otherwise."""
-    for lay in _rx_recent:
-        mt = lay.rx.fullmatch(b)
-        if mt is not None:
+def _state_from_bytes(b: bytes) -> JointStateBlock | None:
+    """A state block in a known fixed layout, decoded with one struct call; None otherwise."""
+    groups = _STATE_DEC.get(len(b))
+    if groups is None:
+        return None
+    for _fmt, unpack, by_consts in groups:
+        v = unpack(b)
+        lay = by_consts.get(v[::2])
+        if lay is not None:
             break
     else:
-        for lay in tuple(_RX_LAYOUTS.values()):  # a snapshot: another thread may be learning a layout
-            mt = lay.rx.fullmatch(b)
-            if mt is not None:
-                _rx_recent.insert(0, lay)
-                del _rx_recent[4:]
-                break
-        else:
-            return None
-    # the four ints as one msgpack array: one C call (msgpack's setup is what costs on a cold thread)
-    seq, t_ns, first_tick, dt_ns = _unpack(b"".join((b"\x94", *mt.groups())))
-    if not _envelope_ok(seq, t_ns, first_tick, lay.n, dt_ns):
         return None
-    base = mt.end(4)
+    if v[7] < 1:  # dt_ns: the int64 format bounds it above, the rules need it positive
+        return None
     leader = _new(_WireArmSignals)
-    leader._buf, leader._base, leader._side = b, base, lay.sides[0]
+    leader._buf, leader._side = b, lay.sides[0]
     follower = _new(_WireArmSignals)
-    follower._buf, follower._base, follower._side = b, base, lay.sides[1]
+    follower._buf, follower._side = b, lay.sides[1]
     # Filled slot by slot rather than through the dataclass's keyword __init__ (every field is set here and
     # none has a __post_init__): with cold caches that halves the cost of building the object.
     out = _new(JointStateBlock)
-    out.seq, out.t_ns, out.rig, out.arm, out.joints = seq, t_ns, lay.rig, lay.arm, list(lay.joints)
-    out.first_tick, out.n, out.dt_ns, out.mode, out.faults = first_tick, lay.n, dt_ns, lay.mode, []
+    rig, arm, mode, n, *joints = lay.key
+    out.seq, out.t_ns, out.rig, out.arm, out.joints = v[1], v[3], rig, arm, joints
+    out.first_tick, out.n, out.dt_ns, out.mode, out.faults = v[5], n, v[7], mode, []
     out.leader, out.follower = leader, follower
     return out
-
-
-_unpack = msgpack.unpackb  # one msgpack int: 1 to 9 bytes the regex has already delimited
 
 
 _new = object.__new__

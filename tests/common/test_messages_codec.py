@@ -116,21 +116,24 @@ def test_every_message_round_trips(msg):
 @given(state_blocks())
 def test_state_block_fast_path_agrees_with_the_generic_path(block):
     # The driver's state blocks take straight-line code; it must accept and produce exactly what the
-    # generic field-by-field path does.
-    # The byte template must produce exactly msgpack's bytes of the generic wire map.
+    # generic field-by-field path does. The fixed layout writes the four envelope ints at full width, so its
+    # bytes differ from msgpack's minimal ints, but they must unpack (with any msgpack reader) to the very
+    # same map, and every decoder path must read the same message from both encodings.
     fast_bytes = m._state_bytes_fast(block)
-    assert fast_bytes is not None
+    assert (fast_bytes is None) == bool(block.faults)  # blocks with faults take the generic path
     generic_bytes = msgpack.packb(m._wire_generic(block), use_bin_type=True)
-    assert fast_bytes == generic_bytes
+    if fast_bytes is not None:
+        assert msgpack.unpackb(fast_bytes) == msgpack.unpackb(generic_bytes)
+        assert len(fast_bytes) == len(m.encode(block))
     obj = msgpack.unpackb(generic_bytes)
     fast, generic = m._state_from_wire_fast(obj), m._from_wire_generic(obj, m.JointStateBlock)
     assert fast is not None
-    m._learn_layout(block.rig, block.arm, tuple(block.joints), block.n, block.mode)
-    from_bytes = m._state_from_bytes_rx(generic_bytes)
-    # the one-regex decoder leaves blocks with faults to the map-level path
+    from_bytes = m._state_from_bytes(fast_bytes) if fast_bytes is not None else None
     assert (from_bytes is None) == bool(block.faults)
+    assert m._state_from_bytes(generic_bytes) is None  # minimal-width ints: not the fixed layout
     for name in block.__dataclass_fields__:
         assert _same(getattr(fast, name), getattr(generic, name)), name
+        assert _same(getattr(m.decode(generic_bytes), name), getattr(generic, name)), name
         if from_bytes is not None:
             assert _same(getattr(from_bytes, name), getattr(generic, name)), name
 
@@ -201,7 +204,7 @@ def test_state_block_bytes_are_decoded_without_msgpack_and_stay_read_only():
     data = m.encode(_block())
     first = m.decode(data)
     second = m.decode(data)
-    assert m._state_from_bytes_rx(data) is not None  # the one-regex path is the one in use
+    assert m._state_from_bytes(data) is not None  # the fixed-layout path is the one in use
     for out in (first, second):
         arr = out.follower.i_meas
         assert not arr.flags.writeable and arr.base is data  # a view of the received bytes themselves
@@ -443,7 +446,7 @@ def test_state_block_with_non_contiguous_arrays_encodes_like_the_generic_path():
     assert not block.follower.tau.flags.c_contiguous
     assert m._state_bytes_fast(block) is None
     data = m.encode(block)
-    assert data == msgpack.packb(m._wire_generic(block), use_bin_type=True)
+    assert data == msgpack.packb(m._wire_generic(block), use_bin_type=True)  # the generic path's bytes
     out = m.decode(data)
     assert np.array_equal(out.leader.vel, block.leader.vel)
     assert np.array_equal(out.follower.tau, block.follower.tau)
@@ -466,4 +469,4 @@ def test_decoded_state_signals_are_lazy_views_that_copy_pickle_and_assign_like_p
     assert not out.follower.pos.any() and np.array_equal(out.follower.vel, block.follower.vel)
     with pytest.raises(AttributeError):
         out.follower.nonexistent  # noqa: B018 - a missing name still raises
-    assert m.encode(m.decode(data)) == data  # a decoded block re-encodes on the template path, byte-identical
+    assert m.encode(m.decode(data)) == data  # a decoded block re-encodes on the fixed layout, identically
