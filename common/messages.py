@@ -561,7 +561,9 @@ SCHEMAS: dict[str, type] = {cls.SCHEMA: cls for cls in MESSAGE_TYPES}
 
 def encode(msg: Any) -> bytes:
     """msg -> msgpack bytes, after checking every field (raises MessageError naming the field)."""
-    data = _state_bytes_fast(msg) if type(msg) is JointStateBlock else None
+    data = None
+    if type(msg) is JointStateBlock:  # the C path first; the Python path learns a new layout for both
+        data = (_encode_state is not None and _encode_state(msg)) or _state_bytes_fast(msg)
     if data is None:
         data = msgpack.packb(_wire_generic(msg), use_bin_type=True)
     if len(data) > MAX_MESSAGE_BYTES:
@@ -610,7 +612,7 @@ def decode(data: bytes | bytearray | memoryview, expected: type | None = None) -
     # State blocks first, before any other dispatch: one call frame less on the 100 Hz path. The byte path
     # raises nothing (it returns None for anything it does not recognise, and _decode then decides).
     if type(data) is bytes and (expected is JointStateBlock or expected is None):
-        fast = _state_from_bytes(data)
+        fast = _decode_state(data) if _decode_state is not None else _state_from_bytes(data)
         if fast is not None:
             return fast
     try:
@@ -791,9 +793,12 @@ class _StateLayout:
 
 
 # encode: key -> layout; decode: message size -> [(struct format, its unpack_from, {stretches: layout})]
+# and the same layouts for the C path: key -> (template, offsets); size -> [(template, offsets, key, sides)]
 _STATE_ENC: dict[tuple[Any, ...], _StateLayout] = {}
 _StateGroup = tuple[str, Callable[[bytes], tuple[Any, ...]], dict[tuple[bytes, ...], _StateLayout]]
 _STATE_DEC: dict[int, list[_StateGroup]] = {}
+_STATE_ENC_C: dict[tuple[Any, ...], tuple[bytes, bytes]] = {}
+_STATE_DEC_C: dict[int, list[tuple[Any, ...]]] = {}
 
 
 def _state_layout(key: tuple[Any, ...]) -> _StateLayout | None:
@@ -836,9 +841,10 @@ def _state_layout(key: tuple[Any, ...]) -> _StateLayout | None:
     lay = _StateLayout(key, (int, int, int, int, *map(type, key)), (n, j), header.pack, tuple(consts),
                        ((offsets[0], (n, j)), (offsets[1], (n, j))))
     if len(_STATE_ENC) >= _STATE_MAX_LAYOUTS:
-        _STATE_ENC.clear()
-        _STATE_DEC.clear()
+        for index in (_STATE_ENC, _STATE_DEC, _STATE_ENC_C, _STATE_DEC_C):
+            index.clear()
     _STATE_ENC[key] = lay
+    _register_c_layout(lay, pos, header.size, nbytes)
     groups = _STATE_DEC.setdefault(pos, [])
     for group_fmt, _unpack, by_consts in groups:
         if group_fmt == fmt:  # same lengths everywhere (say mode teleop and replay): one unpack serves both
@@ -847,6 +853,31 @@ def _state_layout(key: tuple[Any, ...]) -> _StateLayout | None:
     else:
         groups.append((fmt, struct.Struct(fmt).unpack_from, {lay.consts: lay}))
     return lay
+
+
+def _register_c_layout(lay: _StateLayout, size: int, header_size: int, nbytes: int) -> None:
+    """The same layout as plain bytes and int32 offsets for common._wirefast (see its header comment)."""
+    spans: list[tuple[int, int]] = []
+    ints: list[int] = []
+    pos = 0
+    for k, c in enumerate(lay.consts):
+        spans.append((pos, len(c)))
+        pos += len(c)
+        if k < 4:
+            ints.append(pos)  # the int's 8 value bytes follow its marker, the last byte of c
+            pos += 8
+        else:
+            pos += nbytes
+    assert pos == size and ints[-1] + 8 == header_size
+    template = bytearray(size)
+    for (start, length), c in zip(spans, lay.consts, strict=True):
+        template[start:start + length] = c
+    data_offsets = [start + length for start, length in spans[4:]]
+    n, j = lay.shape
+    enc_blob = struct.pack(f"<{7 + len(data_offsets)}i", size, n, j, *ints, *data_offsets)
+    dec_blob = struct.pack(f"<{5 + 2 * len(spans)}i", *ints, len(spans), *(x for span in spans for x in span))
+    _STATE_ENC_C[lay.key] = (bytes(template), enc_blob)
+    _STATE_DEC_C.setdefault(size, []).append((b"".join(lay.consts), dec_blob, lay.key, *lay.sides))
 
 
 def _state_bytes_fast(msg: JointStateBlock) -> bytes | None:
@@ -934,3 +965,19 @@ def _state_from_bytes(b: bytes) -> JointStateBlock | None:
 
 
 _new = object.__new__
+
+
+# The C path (common/_wirefast.c): the same layouts in one C call each way. Built at install time when a C
+# compiler is there; without it (ImportError) the pure-Python path above does the same, a few calls slower.
+try:
+    from common import _wirefast
+except ImportError:  # pragma: no cover - depends on the install
+    _wirefast = None
+if _wirefast is not None:
+    _probe = np.zeros((2, 3))  # the encoder checks it reads numpy's array fields right, or stays off
+    _wirefast.setup(_STATE_ENC_C, _STATE_DEC_C, JointStateBlock, ArmSignals, _WireArmSignals, np.ndarray, _F8,
+                    _probe, _probe.ctypes.data)
+    _encode_state = _wirefast.encode_state
+    _decode_state = _wirefast.decode_state
+else:  # pragma: no cover - depends on the install
+    _encode_state = _decode_state = None

@@ -173,8 +173,19 @@ def _generic_outcome(data: bytes) -> object:
         return "invalid"
 
 
-def test_byte_level_state_decoder_agrees_with_msgpack_on_every_single_byte_change():
-    # The byte-template decoder must never accept what msgpack + the field rules would reject, nor read a
+@pytest.fixture(params=["c", "python"])
+def state_path(request, monkeypatch):
+    """Runs a test once on the C state-block path (common/_wirefast.c) and once on the pure-Python one."""
+    if request.param == "python":
+        monkeypatch.setattr(m, "_encode_state", None)
+        monkeypatch.setattr(m, "_decode_state", None)
+    elif m._wirefast is None:
+        pytest.skip("common._wirefast was not built (no C compiler at install time); the Python path runs")
+    return request.param
+
+
+def test_byte_level_state_decoder_agrees_with_msgpack_on_every_single_byte_change(state_path):
+    # The fixed-layout decoder must never accept what msgpack + the field rules would reject, nor read a
     # different message: flip, drop or truncate at every position of a real block and compare.
     block = _block(n=2, j=2)
     block.seq, block.t_ns = 200, -5  # multi-byte ints in the envelope
@@ -470,3 +481,83 @@ def test_decoded_state_signals_are_lazy_views_that_copy_pickle_and_assign_like_p
     with pytest.raises(AttributeError):
         out.follower.nonexistent  # noqa: B018 - a missing name still raises
     assert m.encode(m.decode(data)) == data  # a decoded block re-encodes on the fixed layout, identically
+
+
+C_ONLY = pytest.mark.skipif(m._wirefast is None, reason="common._wirefast was not built (no C compiler)")
+
+
+@C_ONLY
+@FAST
+@given(state_blocks())
+def test_c_state_codec_agrees_with_the_python_fixed_layout(block):
+    py_bytes = m._state_bytes_fast(block)  # also registers the layout, as encode() does on first use
+    c_bytes = m._wirefast.encode_state(block)
+    assert c_bytes == py_bytes  # None for both when the block has faults
+    if py_bytes is None:
+        return
+    c_block, py_block = m._wirefast.decode_state(py_bytes), m._state_from_bytes(py_bytes)
+    assert type(c_block) is m.JointStateBlock
+    for name in block.__dataclass_fields__:
+        assert _same(getattr(c_block, name), getattr(py_block, name)), name
+        assert _same(getattr(c_block, name), getattr(block, name)), name
+    assert m._wirefast.encode_state(c_block) == py_bytes  # lazily viewed signals encode the same
+
+
+def _odd_blocks() -> list[tuple[str, object]]:
+    """Blocks the fixed layout must not take as they are: each goes to the generic path, which converts or
+    names the field."""
+    cases = []
+
+    def case(name, mutate):
+        b = _block(n=3, j=2)
+        mutate(b)
+        cases.append((name, b))
+
+    case("bool seq", lambda b: setattr(b, "seq", True))
+    case("numpy int seq", lambda b: setattr(b, "seq", np.int64(5)))
+    case("negative seq", lambda b: setattr(b, "seq", -1))
+    case("seq over uint64", lambda b: setattr(b, "seq", 2**64))
+    case("t_ns over int64", lambda b: setattr(b, "t_ns", 2**63))
+    case("zero dt_ns", lambda b: setattr(b, "dt_ns", 0))
+    case("float n", lambda b: setattr(b, "n", 3.0))
+    case("numpy str rig", lambda b: setattr(b, "rig", np.str_("r1")))
+    case("joints tuple", lambda b: setattr(b, "joints", tuple(b.joints)))
+    case("numpy str joint", lambda b: b.joints.__setitem__(0, np.str_(b.joints[0])))
+    case("faults", lambda b: setattr(b, "faults", ["overload"]))
+    case("float32 signal", lambda b: setattr(b.leader, "pos", b.leader.pos.astype(np.float32)))
+    case("big-endian signal", lambda b: setattr(b.follower, "vel", b.follower.vel.astype(">f8")))
+    case("fortran signal", lambda b: setattr(b.follower, "tau", np.asfortranarray(np.ones((3, 2)))))
+    case("transposed signal", lambda b: setattr(b.leader, "i_cmd", np.ones((2, 3))))
+    case("ndarray subclass", lambda b: setattr(b.leader, "i_meas", b.leader.i_meas.view(np.recarray)))
+    case("list signal", lambda b: setattr(b.leader, "vel", b.leader.vel.tolist()))
+    case("signals not ArmSignals", lambda b: setattr(b, "leader", {"pos": b.leader.pos}))
+    return cases
+
+
+ODD = _odd_blocks()
+
+
+@C_ONLY
+@pytest.mark.parametrize(("case", "block"), ODD, ids=[c[0] for c in ODD])
+def test_c_state_encoder_declines_what_the_fixed_layout_cannot_carry(case, block, monkeypatch):
+    m.encode(_block(n=3, j=2))  # the layout is known, so a decline is the rules, not a cache miss
+    assert m._wirefast.encode_state(block) is None
+    try:
+        want: object = m.encode(block)  # the C path first, then Python: same bytes or same error
+    except MessageError as exc:
+        want = str(exc)
+    monkeypatch.setattr(m, "_encode_state", None)
+    try:
+        got: object = m.encode(block)
+    except MessageError as exc:
+        got = str(exc)
+    assert got == want
+
+
+@C_ONLY
+def test_c_state_path_is_the_one_in_use():
+    block = _block()
+    data = m.encode(block)
+    assert m._wirefast.encode_state(block) == data
+    assert m._wirefast.decode_state(data) is not None
+    assert m._wirefast.decode_state(data[:-1]) is None and m._wirefast.decode_state(bytearray(data)) is None
