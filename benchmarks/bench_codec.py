@@ -8,9 +8,10 @@ Target (DESIGN.md §10): codec overhead <= 50 µs per state block.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
@@ -96,6 +97,23 @@ def sample_messages(joints: int = 5) -> dict[str, object]:
     }
 
 
+@contextlib.contextmanager
+def state_path(path: str) -> Iterator[None]:
+    """Within: state blocks take `path`, "c" (common/_wirefast.c) or "python" (its pure-Python twin)."""
+    saved = m._encode_state, m._decode_state
+    if path == "python":
+        m._encode_state = m._decode_state = None
+    try:
+        yield
+    finally:
+        m._encode_state, m._decode_state = saved
+
+
+def state_paths() -> tuple[str, ...]:
+    """The state-block paths this install has: both when the C extension was built, else Python only."""
+    return ("c", "python") if m._wirefast is not None else ("python",)
+
+
 def time_per_call(fn: Callable[[], object], iterations: int, repeats: int) -> float:
     """Median seconds per call over `repeats` batches of `iterations` calls."""
     per_call = []
@@ -154,29 +172,42 @@ def run(args: argparse.Namespace) -> int:
     state = next(r for r in rows if r[0] == "JointStateBlock")
     total = state[2] + state[3]
     verdict = "ok" if total <= STATE_TARGET_US else "OVER"
-    print(f"state block codec overhead {total:.1f} us (target <= {STATE_TARGET_US:.0f} us): {verdict}")
+    path = "C, common/_wirefast.c" if m._wirefast is not None else "Python: common._wirefast not built"
+    print(f"state block codec overhead {total:.1f} us ({path}; target <= {STATE_TARGET_US:.0f} us): "
+          f"{verdict}")
+    msg = sample_messages(args.joints)["JointStateBlock"]
+    data = m.encode(msg)
+    hot_rows = []
+    for path in state_paths():
+        with state_path(path):
+            enc = time_per_call(lambda: m.encode(msg), max(1, args.iterations), max(1, args.repeats)) * 1e6
+            dec = time_per_call(lambda: m.decode(data, type(msg)), max(1, args.iterations),
+                                max(1, args.repeats)) * 1e6
+        hot_rows.append((path, f"{enc:.1f}", f"{dec:.1f}", f"{enc + dec:.1f}"))
+    print_table("state block, hot loop, side by side: the C path and its pure-Python twin",
+                ["path", "encode us", "decode us", "total us"], hot_rows)
     if args.idle_calls > 0:
         from common.realtime import hold_wake_latency, release_wake_latency
 
-        msg = sample_messages(args.joints)["JointStateBlock"]
-        data = m.encode(msg)
         idle_rows = []
         for held in (False, True):
             if held and not hold_wake_latency(0):
-                break  # not permitted (needs write access to /dev/cpu_dma_latency): one row only
+                break  # not permitted (needs write access to /dev/cpu_dma_latency): default rows only
             try:
-                enc = time_after_idle(lambda: m.encode(msg), 0.01, args.idle_calls) * 1e6
-                dec = time_after_idle(lambda: m.decode(data, type(msg)), 0.01, args.idle_calls) * 1e6
+                for path in state_paths():
+                    with state_path(path):
+                        enc = time_after_idle(lambda: m.encode(msg), 0.01, args.idle_calls) * 1e6
+                        dec = time_after_idle(lambda: m.decode(data, type(msg)), 0.01, args.idle_calls) * 1e6
+                    idle_rows.append((
+                        "wake-latency hold 0 us (PM QoS)" if held else "kernel default idle", path,
+                        f"{enc:.1f}", f"{dec:.1f}", f"{enc + dec:.1f}",
+                    ))
             finally:
                 if held:
                     release_wake_latency()
-            idle_rows.append((
-                "wake-latency hold 0 us (PM QoS)" if held else "kernel default idle",
-                f"{enc:.1f}", f"{dec:.1f}", f"{enc + dec:.1f}", f"{(enc + dec) / total:.1f}x",
-            ))
         print_table(
             "state block after 10 ms idle (each call follows a sleep, as at 100 messages/s), side by side",
-            ["idle states", "encode us", "decode us", "total us", "vs hot loop"],
+            ["idle states", "path", "encode us", "decode us", "total us"],
             idle_rows,
         )
     return 0

@@ -6,12 +6,14 @@ Two paths run interleaved in one run, on the same two sessions and the same QoS 
 The publisher stamps each send with CLOCK_MONOTONIC (shared by processes on one host): the typed block
 carries it in t_ns, the raw put in a Zenoh attachment. The subscriber runs in a second process
 (multiprocessing spawn), so the latency includes a real process boundary. Median typed minus median raw is
-the codec overhead per message. Both run twice, side by side: with the kernel's default idle states, and
-with the PM QoS wake-latency hold the arm driver and the policy server take (common/realtime.py), which keeps
-an idle vCPU polling instead of halting into cold caches. The in-situ rows time the same work where it
-runs: the typed put minus the raw put, and the typed subscriber callback minus the raw callback's
-payload.to_bytes() (both pay that copy). The raw path also carries and reads an 8-byte attachment the typed
-path does not: that leans, slightly, in the typed path's favour in the latency row, never against it.
+the codec overhead per message. Both run side by side: with the kernel's default idle states, and with
+the PM QoS wake-latency hold the arm driver and the policy server take (common/realtime.py), which keeps an
+idle vCPU polling instead of halting into cold caches; and each with the state-block codec's C path
+(common/_wirefast.c) and its pure-Python twin, when the C extension is built. The in-situ rows time the
+same work where it runs: the typed put minus the raw put, and the typed subscriber callback minus the raw
+callback's payload.to_bytes() (both pay that copy). The raw path also carries and reads an 8-byte
+attachment the typed path does not: that leans, slightly, in the typed path's favour in the latency row,
+never against it.
 Targets (DESIGN.md §10): median <= 1 ms, codec overhead <= 50 µs.
 """
 
@@ -31,8 +33,16 @@ TARGET_MEDIAN_US = 1000.0
 TARGET_CODEC_US = 50.0
 
 
-def _subscriber_main(port: int, conn: Any) -> None:
-    """Child process: subscribe to both keys, record receive-minus-send in µs, report when told to stop."""
+def _subscriber_main(port: int, conn: Any, path: str = "c") -> None:
+    """Child process: subscribe to both keys, record receive-minus-send in µs, report when told to stop.
+    `path` picks the state-block decoder, as in the publisher (bench_codec.state_path)."""
+    from benchmarks.bench_codec import state_path
+
+    with state_path(path):
+        _subscribe(port, conn)
+
+
+def _subscribe(port: int, conn: Any) -> None:
     import zenoh
 
     from common.messages import JointStateBlock
@@ -97,8 +107,16 @@ def _pct(values: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(q * len(s)))]
 
 
-def measure(seconds: float = 5.0, rate_hz: float = 100.0, joints: int = 5) -> dict[str, Any]:
-    """Run both paths interleaved for `seconds`; returns the latency lists and counts."""
+def measure(seconds: float = 5.0, rate_hz: float = 100.0, joints: int = 5, path: str = "c") -> dict[str, Any]:
+    """Run both paths interleaved for `seconds`, the state-block codec on `path` ("c" or "python") in both
+    processes; returns the latency lists and counts."""
+    from benchmarks.bench_codec import state_path
+
+    with state_path(path):
+        return _measure(seconds, rate_hz, joints, path)
+
+
+def _measure(seconds: float, rate_hz: float, joints: int, path: str) -> dict[str, Any]:
     from benchmarks.bench_codec import sample_messages, time_per_call
     from common import messages as m
     from common.realtime import RateKeeper
@@ -110,7 +128,7 @@ def measure(seconds: float = 5.0, rate_hz: float = 100.0, joints: int = 5) -> di
     session = open_session(TransportConfig.loopback(port, listen=True))
     ctx = mp.get_context("spawn")  # a fresh interpreter: no inherited zenoh runtime
     parent, child = ctx.Pipe()
-    proc = ctx.Process(target=_subscriber_main, args=(port, child), daemon=True)
+    proc = ctx.Process(target=_subscriber_main, args=(port, child, path), daemon=True)
     proc.start()
     try:
         import zenoh
@@ -168,6 +186,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchmarks.bench_codec import state_paths
     from common.realtime import hold_wake_latency, release_wake_latency
 
     summary = []
@@ -176,17 +195,22 @@ def run(args: argparse.Namespace) -> int:
             print("\n(wake-latency hold not permitted: /dev/cpu_dma_latency needs write access; skipped)")
             break
         try:
-            label = ("wake-latency hold 0 us (PM QoS, as the arm driver and policy server run)" if held
-                     else "kernel default idle (no PM QoS request)")
-            summary.append((label, *_report(measure(args.seconds, args.rate, args.joints), args, label)))
+            mode = ("wake-latency hold 0 us (PM QoS, as the arm driver and policy server run)" if held
+                    else "kernel default idle (no PM QoS request)")
+            for path in state_paths():
+                label = f"{mode}, {path} codec"
+                result = measure(args.seconds, args.rate, args.joints, path)
+                summary.append((mode, path, *_report(result, args, label)))
         finally:
             if held:
                 release_wake_latency()
     print_table(
-        "zenoh: side by side (same run, same two processes per mode)",
-        ["mode", "raw median us", "typed median us", "codec overhead us", "target us", "verdict"],
-        [(label, f"{r:.0f}", f"{t:.0f}", f"{t - r:.1f}", f"<= {TARGET_CODEC_US:.0f}",
-          "ok" if t - r <= TARGET_CODEC_US else "OVER") for label, r, t in summary],
+        "zenoh: side by side (same run; per row a fresh pair of processes; c = common/_wirefast.c, python = "
+        "its pure-Python twin)",
+        ["idle states", "codec", "raw median us", "typed median us", "codec overhead us", "target us",
+         "verdict"],
+        [(mode, path, f"{r:.0f}", f"{t:.0f}", f"{t - r:.1f}", f"<= {TARGET_CODEC_US:.0f}",
+          "ok" if t - r <= TARGET_CODEC_US else "OVER") for mode, path, r, t in summary],
     )
     return 0
 

@@ -12,8 +12,9 @@ def _run(capsys, *argv: str) -> str:
 
 
 def test_bench_codec_prints_a_row_per_message_type(capsys):
-    out = _run(capsys, "codec", "--iterations", "20", "--repeats", "1")
+    out = _run(capsys, "codec", "--iterations", "20", "--repeats", "1", "--idle-calls", "5")
     assert "wire bytes" in out and "encode us" in out
+    assert "state block, hot loop, side by side" in out and "\npython " in out  # the pure-Python twin's row
     for name in ("JointStateBlock", "ActionChunk", "CameraFrame", "Command", "EpisodeEvent", "Clock",
                  "WorldState", "Status"):
         assert f"\n{name} " in out
@@ -26,6 +27,7 @@ def test_bench_zenoh_prints_both_paths_and_the_overhead(capsys):
     assert "typed median - raw median" in out and "encode+decode in a hot loop" in out
     assert "in situ: subscriber decode+validate" in out
     assert "/15" in out  # received/sent column: 15 of each path at 100 puts/s for 0.3 s
+    assert "python codec" in out  # the pure-Python twin runs side by side with the C path (when built)
 
 
 def test_bench_loop_prints_both_loops_and_the_ratio(capsys):
