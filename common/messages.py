@@ -24,6 +24,7 @@ layouts (see "State-block wire layouts" below): a couple of C calls each way, be
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from collections.abc import Callable
@@ -976,8 +977,17 @@ except ImportError:  # pragma: no cover - depends on the install
 if _wirefast is not None:
     _probe = np.zeros((2, 3))  # the encoder checks it reads numpy's array fields right, or stays off
     _wirefast.setup(_STATE_ENC_C, _STATE_DEC_C, JointStateBlock, ArmSignals, _WireArmSignals, np.ndarray, _F8,
-                    _probe, _probe.ctypes.data)
+                    _probe, _probe.ctypes.data, decode)
     _encode_state = _wirefast.encode_state
     _decode_state = _wirefast.decode_state
 else:  # pragma: no cover - depends on the install
     _encode_state = _decode_state = None
+
+
+def decoder(expected: type | None = None) -> Callable[[Any], Any]:
+    """decode(data, expected) as one callable for a subscriber to bind once. For state blocks with the C path
+    that is a single C call per message (no Python frame in between); it accepts and raises exactly what
+    decode() does."""
+    if expected is JointStateBlock and _decode_state is not None:
+        return _wirefast.decode_block
+    return functools.partial(decode, expected=expected)

@@ -30,7 +30,7 @@ from typing import Any, Literal
 import zenoh
 
 from common.errors import BiactError, MessageError
-from common.messages import Status, decode, encode
+from common.messages import Status, decode, decoder, encode
 
 log = logging.getLogger(__name__)
 
@@ -213,6 +213,7 @@ class TypedSubscriber:
         # A key without wildcards only ever delivers samples on itself: pass it along instead of building
         # str(sample.key_expr) per sample (~9 µs of the ~100 µs a state block cost on a cold subscriber).
         self._fixed_key: str | None = None if any(c in key for c in "*$") else key
+        self._decode = decoder(msg_type)
         self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -221,7 +222,7 @@ class TypedSubscriber:
             self.counters["received"] += 1
             key = self._fixed_key or str(sample.key_expr)
             try:
-                msg = decode(sample.payload.to_bytes(), self.msg_type)
+                msg = self._decode(sample.payload.to_bytes())
             except MessageError as exc:
                 self.counters["invalid"] += 1
                 self.last_error = f"{key}: {exc}"

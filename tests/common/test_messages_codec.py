@@ -561,3 +561,26 @@ def test_c_state_path_is_the_one_in_use():
     assert m._wirefast.encode_state(block) == data
     assert m._wirefast.decode_state(data) is not None
     assert m._wirefast.decode_state(data[:-1]) is None and m._wirefast.decode_state(bytearray(data)) is None
+
+
+@pytest.mark.parametrize("expected", [m.JointStateBlock, m.Clock, None])
+def test_a_bound_decoder_accepts_and_raises_exactly_what_decode_does(expected, state_path):
+    block = _block()
+    data = m.encode(block)
+    inputs = [data, bytearray(data), memoryview(data), data[:-1], data[:200] + b"\xff" + data[201:],
+              m.encode(m.Clock(rig="r", tick=1)), b"", b"\xc1", 12]
+    bound = m.decoder(expected)
+    for x in inputs:
+        outcomes = []
+        for fn in (bound, lambda v: m.decode(v, expected)):
+            try:
+                outcomes.append(fn(x))
+            except MessageError as exc:
+                outcomes.append(str(exc))
+        got, want = outcomes
+        if isinstance(want, str) or isinstance(got, str):
+            assert got == want, x
+        else:
+            assert type(got) is type(want)
+            for name in want.__dataclass_fields__:
+                assert _same(getattr(got, name), getattr(want, name)), name
