@@ -45,7 +45,7 @@ typedef struct {
 } ArrayFields;
 #define NPY_C_CONTIGUOUS 0x0001
 
-static PyObject *g_f8, *g_fallback;
+static PyObject *g_f8, *g_fallback, *g_encode_fallback;
 static int g_arrays_ok;
 static Py_ssize_t g_sig_off[5];
 /* JointStateBlock's fields, in slot-offset order of g_block_off (rig..n is also the start of a layout key) */
@@ -77,10 +77,10 @@ static int setup_offsets(void);
 static PyObject *build_block(PyObject *data, const unsigned char *p, PyObject *rec);
 static PyObject *setup(PyObject *self, PyObject *args) {
     (void)self;
-    PyObject *enc, *dec, *block, *plain, *wire, *nd, *f8, *probe, *fallback;
+    PyObject *enc, *dec, *block, *plain, *wire, *nd, *f8, *probe, *fallback, *encode_fallback;
     unsigned long long probe_addr;
-    if (!PyArg_ParseTuple(args, "O!O!OOOOOOKO", &PyDict_Type, &enc, &PyDict_Type, &dec, &block, &plain, &wire,
-                          &nd, &f8, &probe, &probe_addr, &fallback))
+    if (!PyArg_ParseTuple(args, "O!O!OOOOOOKOO", &PyDict_Type, &enc, &PyDict_Type, &dec, &block, &plain, &wire,
+                          &nd, &f8, &probe, &probe_addr, &fallback, &encode_fallback))
         return NULL;
     if (!PyType_Check(block) || !PyType_Check(wire) || !PyType_Check(plain) || !PyType_Check(nd)) {
         PyErr_SetString(PyExc_TypeError, "setup: expected the message classes and numpy.ndarray");
@@ -92,6 +92,7 @@ static PyObject *setup(PyObject *self, PyObject *args) {
     Py_XSETREF(g_ndarray, Py_NewRef(nd));
     Py_XSETREF(g_f8, Py_NewRef(f8));
     Py_XSETREF(g_fallback, Py_NewRef(fallback));
+    Py_XSETREF(g_encode_fallback, Py_NewRef(encode_fallback));
     if (setup_offsets() < 0) return NULL; /* the indexes stay unset: every call returns None */
     /* the probe is a float64 C-contiguous (2, 3) array at probe_addr */
     ArrayFields *af = (ArrayFields *)probe;
@@ -305,18 +306,38 @@ static PyObject *build_block(PyObject *data, const unsigned char *p, PyObject *r
  * call on the hot path instead of a Python frame and then one. */
 static PyObject *decode_block(PyObject *self, PyObject *data) {
     PyObject *out = decode_state(self, data);
-    if (out != Py_None || g_fallback == NULL) return out;
+    if (out != Py_None) return out;
     Py_DECREF(out);
+    if (g_fallback == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "_wirefast.setup() was not called");
+        return NULL;
+    }
     return PyObject_CallFunctionObjArgs(g_fallback, data, g_block_type, NULL);
+}
+
+/* encode_message(msg) -> bytes: encode_state for a plain state block, else the Python fallback(msg), which
+ * encodes any message or raises MessageError. A publisher's encoder, for the same reason as decode_block. */
+static PyObject *encode_message(PyObject *self, PyObject *msg) {
+    if (g_block_type != NULL && Py_IS_TYPE(msg, (PyTypeObject *)g_block_type)) {
+        PyObject *out = encode_state(self, msg);
+        if (out != Py_None) return out;
+        Py_DECREF(out);
+    }
+    if (g_encode_fallback == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "_wirefast.setup() was not called");
+        return NULL;
+    }
+    return PyObject_CallOneArg(g_encode_fallback, msg);
 }
 
 static PyMethodDef methods[] = {
     {"setup", setup, METH_VARARGS,
      "setup(enc_index, dec_index, JointStateBlock, ArmSignals, wire ArmSignals, ndarray, float64 dtype, probe "
-     "array, its data address, fallback decode): the layout indexes and classes"},
+     "array, its data address, fallback decode, fallback encode): the layout indexes and classes"},
     {"encode_state", encode_state, METH_O, "encode_state(block) -> bytes, or None for the Python path"},
     {"decode_state", decode_state, METH_O, "decode_state(data) -> JointStateBlock, or None for the Python path"},
     {"decode_block", decode_block, METH_O, "decode_block(data) -> JointStateBlock, else fallback(data, type)"},
+    {"encode_message", encode_message, METH_O, "encode_message(msg) -> bytes: the C path, else encode_fallback"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -977,7 +977,7 @@ except ImportError:  # pragma: no cover - depends on the install
 if _wirefast is not None:
     _probe = np.zeros((2, 3))  # the encoder checks it reads numpy's array fields right, or stays off
     _wirefast.setup(_STATE_ENC_C, _STATE_DEC_C, JointStateBlock, ArmSignals, _WireArmSignals, np.ndarray, _F8,
-                    _probe, _probe.ctypes.data, decode)
+                    _probe, _probe.ctypes.data, decode, encode)
     _encode_state = _wirefast.encode_state
     _decode_state = _wirefast.decode_state
 else:  # pragma: no cover - depends on the install
@@ -991,3 +991,9 @@ def decoder(expected: type | None = None) -> Callable[[Any], Any]:
     if expected is JointStateBlock and _decode_state is not None:
         return _wirefast.decode_block
     return functools.partial(decode, expected=expected)
+
+
+def encoder() -> Callable[[Any], bytes]:
+    """encode() as the callable a publisher binds once: with the C path, one C call per state block (no Python
+    frame in between) and encode() itself for every other message; same bytes and errors either way."""
+    return _wirefast.encode_message if _encode_state is not None else encode

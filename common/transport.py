@@ -30,7 +30,7 @@ from typing import Any, Literal
 import zenoh
 
 from common.errors import BiactError, MessageError
-from common.messages import Status, decode, decoder, encode
+from common.messages import Status, decode, decoder, encode, encoder
 
 log = logging.getLogger(__name__)
 
@@ -143,6 +143,7 @@ class TypedPublisher:
         }
         if priority is not None:
             kw["priority"] = priority
+        self._encode = encoder()
         self._pub = session.declare_publisher(key, **kw)
 
     def put(self, msg: Any) -> bytes:
@@ -150,7 +151,7 @@ class TypedPublisher:
         Raises MessageError if msg is invalid: a publisher bug should fail loudly at its source."""
         if self.auto_seq:
             msg.seq = self.seq
-        data = encode(msg)
+        data = self._encode(msg)
         self._pub.put(data)
         self.seq = msg.seq + 1
         self.counters["sent"] += 1

@@ -584,3 +584,18 @@ def test_a_bound_decoder_accepts_and_raises_exactly_what_decode_does(expected, s
             assert type(got) is type(want)
             for name in want.__dataclass_fields__:
                 assert _same(getattr(got, name), getattr(want, name)), name
+
+
+def test_a_bound_encoder_produces_and_raises_exactly_what_encode_does(state_path):
+    bad_clock = m.Clock(rig="r", tick=1)
+    bad_clock.tick = -1
+    msgs = [_block(), _chunk(), m.Clock(rig="r", tick=1), bad_clock, object(), *(b for _, b in _odd_blocks())]
+    bound = m.encoder()
+    for msg in msgs:
+        outcomes = []
+        for fn in (bound, m.encode):
+            try:
+                outcomes.append(fn(msg))
+            except MessageError as exc:
+                outcomes.append(str(exc))
+        assert outcomes[0] == outcomes[1], msg
