@@ -763,12 +763,13 @@ def _state_from_wire_fast(obj: dict[str, Any]) -> JointStateBlock | None:
 # - decode: one Struct.unpack_from returns every constant stretch and the four ints at once, skipping the
 #   bins; the stretches, as one tuple, find the layout in a dict (so equal bytes, or no layout at all), and
 #   the bins become read-only numpy views of the received bytes when a consumer first reads them.
-# Why: measured on this VM, a 100 Hz publisher or subscriber wakes with cold caches and then every Python
-# step and C call is a miss (an empty call costs ~14 µs, any C call ~10-20 µs more; bench codec's after-idle
-# table). The regex-and-msgpack byte path before this cost ~100 µs each way after 10 ms idle, the
-# template and map-level paths before that more. Blocks in another layout (non-empty faults, minimal-width
-# ints from another encoder or an older recording, another key order) take the map-level path, which
-# accepts or rejects them exactly as the rules say.
+# Why: on this VM a 100 Hz publisher or subscriber wakes with cold caches, and then every Python step and C
+# call it makes is slow (bench codec's after-idle table: the same block costs many times its hot-loop time).
+# The regex-and-msgpack byte path before this cost ~100 µs each way after 10 ms idle. The C path at the end
+# of this module (common/_wirefast.c) does each direction in one call; this Python path is its reference and
+# its fallback. Blocks in another layout (non-empty faults, minimal-width ints from another encoder or an
+# older recording, another key order) take the map-level path, which accepts or rejects them exactly as the
+# rules say.
 
 _U64, _I64 = b"\xcf", b"\xd3"  # msgpack uint 64 / int 64 markers
 _STATE_DATA_MAX = 1 << 20  # bigger blocks (never the driver's) take the generic path
