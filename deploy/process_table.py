@@ -3,8 +3,9 @@
 Both `biact up` (deploy/launcher.py) and `biact deploy units` (deploy/units.py) read PROCESSES and nothing
 else to decide what runs on a host. A row names the process, the command it runs (a `biact` subcommand or a
 python module), the host role that runs it, how it multiplies (once per host, per rig, per camera), a tiny
-predicate for when it runs, its realtime priority and its watchdog. `expand()` turns rows into concrete
-processes for one host.
+predicate for when it runs, its realtime priority and its watchdog, and a command to run after it exits
+(however it exited: torque off after a hardware arm driver). `expand()` turns rows into concrete processes
+for one host.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from common.deployment import WAKE_LATENCY_DEFAULT_US
 from deploy.deployment import Deployment, Host
 
 # ---- when a row runs: tiny named predicates over (deployment, host, instance table) ----
@@ -31,13 +31,19 @@ def has_recorder_dir(dep: Deployment, host: Host, item: dict) -> bool:
     return bool(dep.recorder.get("dir"))
 
 
+def is_hardware(dep: Deployment, host: Host, item: dict) -> bool:
+    return item.get("backend", "sim") == "dynamixel"
+
+
 def has_router(dep: Deployment, host: Host, item: dict) -> bool:
     return dep.router_endpoint(host.name) is not None
 
 
-def interactive(dep: Deployment, host: Host, item: dict) -> bool:
-    """Operator consoles read keys or a pedal: only when the host asks for them (role 'operator')."""
-    return "operator" in host.roles
+def has_pedal(dep: Deployment, host: Host, item: dict) -> bool:
+    """An operator console runs as a service only for a rig with a foot pedal: keys need a terminal, which
+    neither `biact up` nor systemd gives a service (run `biact operator` by hand in one). The host's
+    'operator' role still grants operator rights (commands, episode events) to sessions of that host."""
+    return bool(item.get("pedal"))
 
 
 @dataclass(frozen=True)
@@ -50,7 +56,11 @@ class ProcessRow:
     rt_priority: int | None = None  # None: normal scheduling; "host" priority for arm rows (see expand)
     watchdog_s: float | None = None  # systemd WatchdogSec and the launcher's stale-heartbeat restart
     notify: bool = False  # the service sends sd_notify READY/WATCHDOG (Type=notify)
+    start_timeout_s: float = 30.0  # systemd TimeoutStartSec=: how long READY may take
     after: tuple[str, ...] = ()  # row names (un-templated) it starts after
+    # run after the process exits, however it exited (systemd ExecStopPost=, the launcher likewise)
+    post_exit: tuple[str, ...] = ()
+    post_exit_when: Predicate = always
 
 
 PROCESSES: tuple[ProcessRow, ...] = (
@@ -59,6 +69,8 @@ PROCESSES: tuple[ProcessRow, ...] = (
         ("python", "-m", "deploy.router", "--config", "{config}", "--host", "{host}"),
         role="router",
         when=has_router,
+        watchdog_s=2.0,
+        notify=True,
     ),
     ProcessRow(
         "arm_driver_{rig}",
@@ -69,12 +81,18 @@ PROCESSES: tuple[ProcessRow, ...] = (
         watchdog_s=2.0,
         notify=True,
         after=("router",),
+        # a SIGKILLed or crashed driver runs no code of its own: its motors' torque goes off from outside
+        post_exit=("python", "-m", "services.arm_driver.torque_off", "--config", "{config}",
+                   "--rig", "{rig}"),
+        post_exit_when=is_hardware,
     ),
     ProcessRow(
         "camera_{camera}",
         ("biact", "camera", "--config", "{config}", "--camera", "{camera}"),
         role="camera",
         per="camera",
+        watchdog_s=5.0,
+        notify=True,
         after=("router",),
     ),
     ProcessRow(
@@ -82,32 +100,28 @@ PROCESSES: tuple[ProcessRow, ...] = (
         ("biact", "record", "--config", "{config}"),
         role="recorder",
         when=has_recorder_dir,
+        watchdog_s=5.0,
+        notify=True,
         after=("router",),
     ),
     ProcessRow(
-        # The policy server takes its own serve.toml or flags, not the deployment file: filled from [policy].
+        # From the deployment file like every service: [policy] names checkpoint, device and rigs, and the
+        # file says how its host joins (with TLS, as a client presenting the `policy` certificate).
         "policy_server",
-        (
-            "biact",
-            "serve",
-            "--checkpoint",
-            "{checkpoint}",
-            "--device",
-            "{device}",
-            "{rig_args}",
-            "{connect_args}",
-            "{wake_args}",
-        ),
+        ("biact", "serve", "--config", "{config}"),
         role="policy",
         when=has_checkpoint,
+        watchdog_s=10.0,
+        notify=True,
+        start_timeout_s=300.0,  # READY comes once the model is loaded and warm (minutes on a CPU)
         after=("router",),
     ),
     ProcessRow(
         "operator_{rig}",
-        ("biact", "operator", "--config", "{config}", "--rig", "{rig}"),
+        ("biact", "operator", "--config", "{config}", "--rig", "{rig}", "--pedal", "{pedal}"),
         role="operator",
         per="rig",
-        when=interactive,
+        when=has_pedal,
         after=("router",),
     ),
 )
@@ -125,11 +139,13 @@ class Process:
     watchdog_s: float | None
     notify: bool
     after: tuple[str, ...]
+    post_exit: tuple[str, ...] = ()  # templated like argv; empty: nothing to run after it exits
 
 
 def _instances(row: ProcessRow, dep: Deployment, host: Host) -> list[tuple[dict, dict[str, str]]]:
     if row.per == "rig":
-        return [(t, {"rig": n}) for n, t in dep.rigs.items() if t.get("host") == host.name]
+        return [(t, {"rig": n, "pedal": str(t.get("pedal", ""))}) for n, t in dep.rigs.items()
+                if t.get("host") == host.name]
     if row.per == "camera":
         return [
             (t, {"camera": n, "rig": t.get("rig", "")})
@@ -142,25 +158,8 @@ def _instances(row: ProcessRow, dep: Deployment, host: Host) -> list[tuple[dict,
     return [({}, {})]
 
 
-def _argv(template: tuple[str, ...], fill: dict[str, str], dep: Deployment, host: Host) -> tuple[str, ...]:
-    """Fill a row's argv; "{rig_args}" becomes --rig R per rig the policy serves, "{connect_args}"
-    --connect to this host's router (nothing without one), "{wake_args}" the host's wake-latency hold when it
-    is not the default (the server's flags, unlike the arm driver, do not come from the deployment file)."""
-    out: list[str] = []
-    for a in template:
-        if a == "{rig_args}":
-            for r in dep.policy.get("rigs", list(dep.rigs)):
-                out += ["--rig", str(r)]
-        elif a == "{connect_args}":
-            ep = dep.router_endpoint(host.name)
-            out += ["--connect", ep] if ep else []
-        elif a == "{wake_args}":
-            if host.wake_latency_us != WAKE_LATENCY_DEFAULT_US:
-                us = -1 if host.wake_latency_us is None else host.wake_latency_us
-                out += ["--wake-latency-us", str(us)]
-        else:
-            out.append(a.format(**fill))
-    return tuple(out)
+def _argv(template: tuple[str, ...], fill: dict[str, str]) -> tuple[str, ...]:
+    return tuple(a.format(**fill) for a in template)
 
 
 def expand(dep: Deployment, host_name: str, config_path: str | None = None) -> list[Process]:
@@ -177,13 +176,12 @@ def expand(dep: Deployment, host_name: str, config_path: str | None = None) -> l
             fill = {
                 "config": config,
                 "host": host.name,
-                "checkpoint": str(dep.policy.get("checkpoint", "")),
-                "device": str(dep.policy.get("device", "cpu")),
                 **names,
             }
             name = row.name.format(**fill)
-            argv = _argv(row.argv, fill, dep, host)
+            argv = _argv(row.argv, fill)
             rt = host.arm_priority if row.rt_priority is not None and row.role == "arm" else row.rt_priority
             cores = host.arm_cores if row.role == "arm" else ()
-            out.append(Process(name, row, argv, rt, cores, row.watchdog_s, row.notify, row.after))
+            post = _argv(row.post_exit, fill) if row.post_exit and row.post_exit_when(dep, host, item) else ()
+            out.append(Process(name, row, argv, rt, cores, row.watchdog_s, row.notify, row.after, post))
     return out

@@ -36,6 +36,7 @@ from common.chunk_schedule import ChunkSchedule, parse_schedule
 from common.deployment import host_wake_latency_us, read_deployment, transport_for_host
 from common.entry import standalone_main
 from common.errors import BiactError, ConfigError
+from common.sd_notify import Heartbeat, Notifier
 from common.transport import TransportConfig, open_session
 
 log = logging.getLogger("policy_server")
@@ -133,12 +134,17 @@ def serve(cfg: ServeConfig, stop: threading.Event, ready: threading.Event | None
             max_frame_age_ms=cfg.max_frame_age_ms,
             stall_ms=cfg.stall_ms,
         )
+        notifier = Notifier()
+        heartbeat = Heartbeat(notifier, lambda: not stop.is_set())  # the process and its loop are alive
         try:
             server.start()
             if ready is not None:
                 ready.set()
+            notifier.ready()  # systemd Type=notify / `biact up`: model warm, subscribed, token declared
+            heartbeat.start()
             server.run(stop)
         finally:
+            heartbeat.stop()
             server.close()
 
 
@@ -207,6 +213,7 @@ def from_deployment(raw: dict[str, Any], file: str) -> ServeConfig:
         )
     transport = transport_for_host(raw, host, file, "policy")
     kw = {k: pol[k] for k in POLICY_KEYS[2:] if k in pol}
+    kw.setdefault("rigs", list(raw.get("rigs", {})))  # none named: every rig of the deployment
     # The chunk schedule and the pace are the rig's (the arm driver reads the same tables): one source, so a
     # lockstep world and its server can never disagree on when a chunk is due.
     served = kw.get("rigs", [])
