@@ -38,6 +38,7 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec(("serve",), "policy_server.server", "policy server: streams time-stamped action chunks over Zenoh"),
     CommandSpec(("export", "lerobot"), "policy_server.dataset.lerobot_export", "episode MCAP files -> a LeRobotDataset (v3.0: parquet + AV1/H.264 video)"),
     CommandSpec(("eval",), "biact.experiments.evaluate", "run a checkpoint autonomously in sim and score success by stage"),
+    CommandSpec(("experiment", "window"), "biact.experiments.window", "force-window map: success per gripper width error, position-only vs bilateral"),
     CommandSpec(("up",), "deploy.launcher", "start a host's services (or the loopback sim deployment) as child processes"),
     CommandSpec(("deploy", "units"), "deploy.units", "write systemd units for one host of a deployment file"),
     CommandSpec(("faults",), "biact.experiments.faults", "two hosts end to end, then every service killed mid-episode, the link cut and impaired, TLS/ACL probed: a table"),
@@ -50,6 +51,8 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec(("bench", "recorder"), "benchmarks.bench_recorder", "recorder at the paper's load and above, vs a bare MCAP writer"),
     CommandSpec(("bench", "policy"), "benchmarks.bench_policy", "inference latency and training samples/s per preset"),
     CommandSpec(("bench", "e2e"), "benchmarks.bench_e2e", "observation published -> chunk at the arm, minus model time"),
+    CommandSpec(("bench", "stiffness"), "benchmarks.bench_stiffness", "the nine objects' stiffness at the OMX fingers vs the paper's hardness classes"),
+    CommandSpec(("bench", "rfob"), "benchmarks.bench_rfob", "gripper RFOB vs true contact torque, ideal and realistic XM430 sensing"),
 )
 
 GROUP_HELP = {
@@ -57,4 +60,5 @@ GROUP_HELP = {
     "deploy": "deployment files: systemd units",
     "export": "episode MCAP files into other tools' formats: LeRobot",
     "bench": "benchmarks that print figures (never tests)",
+    "experiment": "the paper's experiments in sim (the force-window map)",
 }

@@ -172,6 +172,8 @@ class EpisodeResult:
     watchdog_holds: int
     grip_tau_true: float  # median true contact torque on the gripper joint while held (N*m), nan if never
     video: str = ""
+    # what force did to the object (sim.tasks.grasp_physics.GraspRecord): grip force, slip, damage
+    physics: dict[str, float | str] = field(default_factory=dict)
 
 
 class InProcessPolicy:
@@ -383,6 +385,7 @@ class EvalRig:
             pos_only_ticks=counts["pos_only"], bilateral_ticks=counts["bilateral"],
             watchdog_holds=p.counters["watchdog_holds"] - holds0,
             grip_tau_true=float(np.median(grip)) if grip else math.nan,
+            physics=task.physics() if hasattr(task, "physics") else {},
         )
 
 

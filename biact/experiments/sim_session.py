@@ -32,6 +32,7 @@ from services.arm_driver.state_block import BlockBuffer, block_message
 AUTONOMOUS_SETTLE_S = 0.3  # sim seconds an autonomous episode holds at home before the policy takes over
 TAIL_S = 0.3  # sim seconds an episode runs on after its end condition, so the object settles before scoring
 _NOT_STAGES = ("final", "ticks", "success", "object")  # the final mark's other keys
+_PHYSICS = "physics."  # and its grasp record (sim_backend: grip force, slip, damage)
 
 
 def sim_rig_config(robot: str = "omx", task: str = "pick_place", arm: str = "main", *, rig: str = "sim",
@@ -62,7 +63,13 @@ class EpisodeRun:
     @property
     def stages(self) -> dict[str, bool]:
         """The task's stages and "failed", as the final mark reported them."""
-        return {k: bool(v) for k, v in self.final.items() if k not in _NOT_STAGES}
+        return {k: bool(v) for k, v in self.final.items()
+                if k not in _NOT_STAGES and not k.startswith(_PHYSICS)}
+
+    @property
+    def physics(self) -> dict[str, Any]:
+        """What force did to the object (sim.tasks.grasp_physics.GraspRecord), from the final mark."""
+        return {k[len(_PHYSICS):]: v for k, v in self.final.items() if k.startswith(_PHYSICS)}
 
     @property
     def success(self) -> bool:
@@ -292,7 +299,8 @@ class _Recording:
         op = self.s.sim.setup.operator
         meta: dict[str, Any] = {"task": self.s.rig.config.task, "object": run.object, "seed": run.seed,
                                 "failure": run.failure,
-                                "grasp_tau_felt": float(getattr(op, "grasp_tau", 0.0))}
+                                "grasp_tau_felt": float(getattr(op, "grasp_tau", 0.0)),
+                                "physics": run.physics}
         if op is not None and hasattr(op, "phase_times"):
             meta["phases"] = {k: [float(a), float(b)] for k, (a, b) in op.phase_times().items()}
         start = self.s.sim.episode_setup

@@ -58,7 +58,10 @@ class _CtlView:
 
 
 def make_rig(cfg, scene=None, pairs: tuple[str, ...] = ("arm",), robot: str = "omx") -> Rig:  # noqa: ANN001
-    return bare_sim_rig(cfg, pairs=pairs, robot_name=robot, scene=scene)
+    rig = bare_sim_rig(cfg, pairs=pairs, robot_name=robot, scene=scene)
+    # the controller's own accuracy: a plant exactly as the controller models it (sim.motor_model.Sensing)
+    rig.sim.world.set_sensing("ideal")
+    return rig
 
 
 def make_pair(cfg, scene=None, home=HOME, mode: str = "teleop"):  # noqa: ANN001, ANN201
