@@ -2,7 +2,8 @@
 format) plus the Zenoh settings of the host it runs on. Every error names the file, the field and what is
 allowed.
 
-    [rigs.<rig>]        host, robot, backend ("sim" | "dynamixel"), task, pace, operator, world_rate_hz, block
+    [rigs.<rig>]        host, robot, backend ("sim" | "dynamixel"), task, pace, operator, world_rate_hz,
+                        block, bus_io ("auto" | "sequential" | "concurrent")
     [rigs.<rig>.chunks] timeout_s, blend_s, ensemble_m, limit_margin, ref_tolerance, replan_s, threshold
     [rigs.<rig>.arms.<arm>]  leader_port, follower_port, leader_ids, follower_ids, baud
     [zenoh]             routers.<host> (the endpoint this driver connects to), multicast_scouting, tls
@@ -24,6 +25,7 @@ from common.transport import TransportConfig
 BACKENDS = ("sim", "dynamixel")
 PACES = ("realtime", "lockstep")
 OPERATORS = ("scripted", "none")
+BUS_IO = ("auto", "sequential", "concurrent")  # services.arm_driver.bus_io
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,7 @@ class RigConfig:
     block: int = 10
     rate_hz: float = 1000.0
     lockstep_wait_s: float = 30.0  # lockstep: a chunk wait gives up (holds, counts) after this wall time
+    bus_io: str = "auto"  # reading the buses of a tick: all at once on hardware ("auto"), or as named
     chunks: ChunkConfig = field(default_factory=ChunkConfig)
     arms: tuple[ArmConfig, ...] = ()
     source: str = ""  # the deployment file it came from (for error messages)
@@ -173,6 +176,7 @@ def parse_rig(raw: dict[str, Any], rig: str, file: str) -> RigConfig:
         world_rate_hz=_num(t, "world_rate_hz", 100.0, file, w, 1.0, 1000.0),
         block=block,
         lockstep_wait_s=_num(t, "lockstep_wait_s", 30.0, file, w, 0.01, 3600.0),
+        bus_io=_choice(t, "bus_io", "auto", BUS_IO, file, w),
         chunks=chunks,
         arms=tuple(arms),
         source=file,

@@ -1,7 +1,8 @@
 """The arm driver's 1 kHz logic: one `step()` per tick, in named phases, for one or more leader/follower
 pairs.
 
-    commands -> read buses -> references (chunks, watchdog) -> control (filters, observers, mode law, limiter)
+    commands -> read buses (all at once on hardware) -> references (chunks, watchdog)
+             -> control (filters, observers, mode law, limiter)
              -> safety -> write buses -> record (state block)
 
 It holds no Zenoh session and reads no clock: the caller passes `now_ns`, and messages arrive through
@@ -29,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from common.motor_bus import BusFault, MotorBus
+from services.arm_driver.bus_io import BusReader
 from services.arm_driver.chunk_executor import ChunkExecutor, Coverage, TimedChunk
 from services.arm_driver.safety import ArmLimits, check_chunk, check_command_arms
 from services.arm_driver.state_block import StateBlockAccumulator
@@ -88,7 +90,10 @@ class ArmDriver:
         pairs: list[Pair],
         out: queue.SimpleQueue,
         make_controller: Callable[[], Any] | None = None,
+        bus_io: str = "auto",
     ) -> None:
+        """bus_io: how a tick reads the buses (services.arm_driver.bus_io): "auto" (all at once on
+        hardware, in sequence in sim), "sequential" or "concurrent"."""
         self.rig = rig
         self.pairs = pairs
         self.by_name = {p.name: p for p in pairs}
@@ -98,6 +103,7 @@ class ArmDriver:
         self.now_ns = 0
         self._commands: deque[Any] = deque(maxlen=256)
         self.counters: dict[str, int] = {"commands_rejected": 0}
+        self.io = BusReader(pairs, bus_io)
 
     # ---- inboxes (any thread) ----
     def submit_command(self, cmd: Any) -> None:
@@ -120,8 +126,8 @@ class ArmDriver:
         self.now_ns = now_ns
         if self._commands:
             self._commands_phase()
+        self._read()
         for p in self.pairs:
-            self._read(p)
             self._reference(p, now_ns)
             self._control(p, dt)
             self._safety(p)
@@ -140,12 +146,14 @@ class ArmDriver:
                 p.counters["commands"] += 1
                 self.set_mode(p, cmd.mode, reason=cmd.reason)
 
-    def _read(self, p: Pair) -> None:
-        try:
-            p.leader.read(p.lp, p.lv, p.lc)
-            p.follower.read(p.fp, p.fv, p.fc)
-        except BusFault as exc:
-            self._bus_fault(p, exc)
+    def _read(self) -> None:
+        # Every bus of the rig, concurrently on hardware; the fault path runs here, on the loop thread, once
+        # no bus is in use any more.
+        faults = self.io.read()
+        if faults:
+            pairs = self.pairs
+            for index, exc in faults:
+                self._bus_fault(pairs[index], exc)
 
     def _reference(self, p: Pair, now_ns: int) -> None:
         if p.mode not in CHUNK_MODES or p.estopped:
@@ -282,6 +290,7 @@ class ArmDriver:
         """After a world reset or rebuild (new episode): the buses are torque-off and the arm may have been
         teleported, so take fresh filters and re-enter the commanded mode. An estopped pair stays estopped."""
         p.leader, p.follower = leader, follower
+        self.io.bind(self.pairs)
         p.enabled = False
         self._fresh_controller(p)
         if p.estopped:
@@ -301,6 +310,10 @@ class ArmDriver:
                     bus.disable()
                 except Exception:  # noqa: BLE001
                     log.exception("torque off failed on %s", p.name)
+
+    def close(self) -> None:
+        """Stop the bus reader's worker threads (after torque off; the loop has stopped)."""
+        self.io.close()
 
     def flush(self) -> None:
         for p in self.pairs:

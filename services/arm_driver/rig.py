@@ -108,7 +108,8 @@ class Rig:
             leader, follower = sim.buses(arm.name) if sim is not None else _hardware_buses(rig, arm)
             pairs.append(make_pair(i, arm.name, rig, robot_cfg, leader, follower, out))
         driver = ArmDriver(rig.name, pairs, out,
-                           make_controller=lambda: PairController(robot_cfg, 1.0 / rig.rate_hz))
+                           make_controller=lambda: PairController(robot_cfg, 1.0 / rig.rate_hz),
+                           bus_io=rig.bus_io)
         return cls(config=rig, robot=robot_cfg, driver=driver, sim=sim)
 
     @property
@@ -152,6 +153,7 @@ class Rig:
     def close(self) -> None:
         """Torque off on every bus, then close them."""
         self.driver.torque_off()
+        self.driver.close()
         for p in self.driver.pairs:
             for bus in (p.leader, p.follower):
                 try:
