@@ -255,9 +255,13 @@ class DxlEmulator:
             return None
         return struct.unpack_from("I", buf, 40)[0]
 
-    def _advance(self, now: float) -> None:
+    def _advance(self, now: float, *, whole_steps: bool = False) -> None:
+        """Motor physics up to `now`. whole_steps (per packet): only once a full physics step (1 ms) is due,
+        as a firmware samples on its own clock; without it (a test asking for a register) up to now. Two
+        packets a cycle would otherwise each run a step of every motor's model, which alone costs more CPU
+        than the host side of the bus."""
         dt = now - self._t_phys
-        if dt <= 0.0:
+        if dt <= 0.0 or (whole_steps and dt < _PHYSICS_DT):
             return
         self._t_phys = now
         dt = min(dt, 0.5)  # after a long stall, do not spend seconds catching up
@@ -288,7 +292,7 @@ class DxlEmulator:
             for pkt in reader.feed(data):
                 t0 = time.perf_counter()
                 with self._lock:
-                    self._advance(t0)
+                    self._advance(t0, whole_steps=True)
                     baud = self._tty_baud()
                     try:
                         replies = self._handle(pkt, baud)

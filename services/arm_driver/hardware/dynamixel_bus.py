@@ -7,8 +7,15 @@ Per 1 kHz cycle it moves exactly two packets on the wire:
 - write_current():  ONE sync write of Goal_Current (102).
 
 SI conversion happens here and only here: angle = direction * (counts - homing_offset) * 2π/4096, velocity and
-current likewise signed by direction. Buffers are allocated once; the read path parses the SDK's status packet
-in place through a numpy structured view.
+current likewise signed by direction. Buffers are allocated once.
+
+The 1 kHz path (the fast sync read and the sync writes) does not go through the SDK's packet code, which
+builds lists byte by byte, rebuilds its CRC table on every call and flushes the port before every packet:
+the request is built once, the status packet is read into a preallocated buffer and parsed in place through
+a numpy structured view, and a sync write's values go into its packet through a numpy view. Setup, the plain
+sync read, the fault path and anything unusual (a reply that is not exactly the expected packet, values that
+would need byte stuffing) use the SDK as before. `lean_path = False` runs the SDK for everything (the tests
+hold the two to the same bytes and values).
 
 Safety: a status packet with the hardware-alert bit raises BusFault naming the motors and the decoded
 Hardware_Error_Status bits; a transaction that still fails after `retries` retries raises BusFault naming the
@@ -20,6 +27,8 @@ from __future__ import annotations
 
 import atexit
 import logging
+import math
+import os
 import select
 import termios
 import time
@@ -50,6 +59,68 @@ assert _RECORD.itemsize == _SEG
 
 
 _PORT_ERRORS = (OSError, ValueError, termios.error)
+_HEADER = b"\xff\xff\xfd"
+_INST_FAST_SYNC_READ = 0x8A
+_INST_SYNC_WRITE = 0x83
+
+
+def _crc_table() -> tuple[int, ...]:
+    # DYNAMIXEL Protocol 2.0 CRC-16 (polynomial 0x8005, no reflection, initial value 0): the SDK's table,
+    # computed instead of copied.
+    table = []
+    for i in range(256):
+        crc = i << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x8005) if crc & 0x8000 else crc << 1
+        table.append(crc & 0xFFFF)
+    return tuple(table)
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc16(data: bytes | bytearray | memoryview, n: int) -> int:
+    """CRC of the first n bytes. The SDK's updateCRC rebuilds its 256-entry table on every call; this one
+    is made once."""
+    t, crc = _CRC_TABLE, 0
+    for i in range(n):
+        crc = ((crc << 8) & 0xFFFF) ^ t[((crc >> 8) ^ data[i]) & 0xFF]
+    return crc
+
+
+def _packet(dxl_id: int, inst: int, params: bytes) -> bytearray:
+    """A Protocol 2.0 instruction packet with its CRC (the caller makes sure no stuffing is needed)."""
+    length = len(params) + 3
+    pkt = bytearray(_HEADER + bytes([0, dxl_id, length & 0xFF, length >> 8, inst]) + params + b"\0\0")
+    crc = crc16(pkt, len(pkt) - 2)
+    pkt[-2], pkt[-1] = crc & 0xFF, crc >> 8
+    return pkt
+
+
+class _SyncWritePacket:
+    """A sync write of one `size`-byte register to every motor, built in place: the values go in through a
+    numpy view of the packet (no per-motor Python), then the CRC. `None` from fill() where the values would
+    need byte stuffing (FF FF FD inside the payload), which only the SDK's own builder does."""
+
+    def __init__(self, ids: Sequence[int], address: int, size: int) -> None:
+        n = len(ids)
+        params = bytes([address & 0xFF, address >> 8, size & 0xFF, size >> 8]) + bytes((1 + size) * n)
+        self.packet = _packet(sdk.BROADCAST_ID, _INST_SYNC_WRITE, params)
+        rec = np.dtype([("id", "u1"), ("v", "<i2" if size == 2 else "<i4")])
+        self._rec = np.frombuffer(self.packet, dtype=rec, count=n, offset=12)
+        self._rec["id"] = ids
+        self._values = self._rec["v"]
+        self._crc_at = len(self.packet) - 2
+
+    def fill(self, lsb: np.ndarray) -> bytearray | None:
+        self._values[:] = lsb  # rounded and clipped to the register's range by the caller
+        pkt = self.packet
+        if pkt.find(_HEADER, 1, self._crc_at) >= 0:
+            return None
+        crc = crc16(pkt, self._crc_at)
+        pkt[self._crc_at] = crc & 0xFF
+        pkt[self._crc_at + 1] = crc >> 8
+        return pkt
 
 
 class DxlPortHandler(sdk.PortHandler):
@@ -173,6 +244,20 @@ class DynamixelBus:
         self._cmd_current = np.zeros(n)
         self._cmd_velocity = np.zeros(n)
         self._cmd_position = np.zeros(n)
+        # The 1 kHz path's own packets (module docstring): the fast sync read request is the same every
+        # cycle, the sync writes are filled in place.
+        self._fast_request = bytes(_packet(
+            sdk.BROADCAST_ID, _INST_FAST_SYNC_READ,
+            bytes([xm430.STATE_BLOCK_ADDRESS & 0xFF, xm430.STATE_BLOCK_ADDRESS >> 8,
+                   xm430.STATE_BLOCK_SIZE & 0xFF, xm430.STATE_BLOCK_SIZE >> 8, *self.ids])))
+        assert self._fast_request.find(_HEADER, 1) < 0  # IDs <= 252, address 126: never needs stuffing
+        self._fast_view = memoryview(self._fast_buf)
+        self._fast_ids = np.array(self.ids, dtype=np.uint8)
+        self._fast_id_field = self._fast_rec["id"]
+        self._sync_packets = {addr: _SyncWritePacket(self.ids, addr, size)
+                              for addr, size in ((ADDR["Goal_Current"], 2), (ADDR["Goal_Velocity"], 4),
+                                                 (ADDR["Goal_Position"], 4))}
+        self.lean_path = True  # the 1 kHz read and write without the SDK's packet code (tests compare both)
         self._param2 = [0] * (3 * n)  # sync write params: ID, 2 data bytes per motor
         self._param4 = [0] * (5 * n)
         for k, i in enumerate(self.ids):
@@ -361,6 +446,55 @@ class DynamixelBus:
 
     # ------------------------------------------------------------------ the 1 kHz path
     def _read_fast(self) -> int:
+        return self._read_fast_lean() if self.lean_path else self._read_fast_sdk()
+
+    def _read_fast_lean(self) -> int:
+        """The fast sync read without the SDK's packet code: the prebuilt request goes out in one write, the
+        status packet lands in the preallocated buffer, and header, length, IDs and CRC are checked against
+        what this request must get back. Anything else is RX_CORRUPT and the caller's fallback (the SDK's
+        plain sync read, which resynchronizes on a header) takes over within the same attempt."""
+        port = self._port
+        fd = port.ser.fd
+        need = self._expected_len
+        view, buf = self._fast_view, self._fast_buf
+        try:
+            termios.tcflush(fd, termios.TCIFLUSH)  # stale bytes of an earlier timed-out reply go first
+            request = self._fast_request
+            try:
+                sent = os.write(fd, request)
+            except BlockingIOError:
+                return sdk.COMM_TX_FAIL  # the port's output buffer is full: retried by the caller
+            while sent < len(request):
+                sent += os.write(fd, request[sent:])
+            deadline = time.perf_counter() + (port.tx_time_per_byte * (len(request) + need)
+                                              + port.rx_timeout_ms) * 1e-3
+            got = 0
+            while got < need:
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0.0:
+                    return sdk.COMM_RX_TIMEOUT if got == 0 else sdk.COMM_RX_CORRUPT
+                if not select.select((fd,), (), (), remaining)[0]:
+                    continue
+                try:
+                    k = os.readv(fd, (view[got:],))
+                except BlockingIOError:
+                    continue
+                if k == 0:  # readable but no data: the far end is gone (as pyserial reports it)
+                    raise OSError("device reports readiness to read but returned no data")
+                if got < 7 <= got + k and (buf[:3] != _HEADER or buf[4] != sdk.BROADCAST_ID
+                                           or buf[5] | (buf[6] << 8) != need - 7):
+                    return sdk.COMM_RX_CORRUPT  # e.g. an instruction-error status from firmware without 0x8A
+                got += k
+        except _PORT_ERRORS as e:
+            raise port._lost(e) from e
+        if buf[7] != 0x55 or not np.array_equal(self._fast_id_field, self._fast_ids):
+            return sdk.COMM_RX_CORRUPT
+        if crc16(buf, need - 2) != buf[need - 2] | (buf[need - 1] << 8):
+            return sdk.COMM_RX_CORRUPT
+        self._rec, self._fields = self._fast_rec, self._fast_fields
+        return sdk.COMM_SUCCESS
+
+    def _read_fast_sdk(self) -> int:
         ph, port = self._ph, self._port
         result = ph.syncReadTx(port, xm430.STATE_BLOCK_ADDRESS, xm430.STATE_BLOCK_SIZE, self._id_list,
                                len(self._id_list), True)
@@ -446,6 +580,10 @@ class DynamixelBus:
 
     def _sync_write(self, address: int, size: int, lsb: np.ndarray) -> None:
         self._require_connected()
+        packet = self._sync_packets[address].fill(lsb) if self.lean_path else None
+        if packet is not None:
+            self._write_packet(packet)
+            return
         if size == 2:
             p = self._param2
             for k in range(len(self._id_list)):
@@ -468,6 +606,24 @@ class DynamixelBus:
             self.stats["retries"] += 1
         self._comm_fault(f"sync write to {address}: {self._ph.getTxRxResult(result)}")
 
+    def _write_packet(self, packet: bytearray) -> None:
+        """A transmit-only packet (a sync write) straight to the port; like the SDK's path, a failure to
+        write is retried `retries` times, then a BusFault."""
+        fd = self._port.ser.fd
+        for _ in range(self.retries + 1):
+            try:
+                sent = os.write(fd, packet)
+                while sent < len(packet):
+                    sent += os.write(fd, memoryview(packet)[sent:])
+            except BlockingIOError:
+                self.stats["retries"] += 1
+                continue
+            except _PORT_ERRORS as e:
+                raise self._port._lost(e) from e
+            self.stats["writes"] += 1
+            return
+        self._comm_fault(f"sync write: the port took no data after {self.retries + 1} attempts")
+
     def _sync_write1(self, address: int, value: int) -> int:
         param = []
         for i in self.ids:
@@ -478,7 +634,9 @@ class DynamixelBus:
         """x (SI) -> signed LSB, rounded and clipped; non-finite entries become 0 (never move on garbage)."""
         t = self._tmp
         np.divide(x, to_lsb, out=t)
-        if not np.isfinite(t).all():
+        # t·t is finite exactly when every entry is finite (or overflows, and then the exact check runs):
+        # unlike np.isfinite(t).all() it makes no temporary array
+        if not math.isfinite(t.dot(t)) and not np.isfinite(t).all():
             t[~np.isfinite(t)] = 0.0
         np.rint(t, out=t)
         if limit is not None:
