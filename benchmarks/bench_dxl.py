@@ -9,6 +9,15 @@ Then
     overhead       = measured − wire time (host Python + SDK + pty hops + the emulator's own Python, shown
     apart)
 The DESIGN.md §10 target: ≤ 0.6 ms of bus time per cycle for 7 motors at 4 Mbps.
+
+Then a robot PC's whole rig (`--rig-buses 4`, 0 skips it): two ALPHA-α pairs (7 motors a bus) on four
+emulated buses at 4 Mbps with wire timing, each emulator in its own process, through the arm driver's own
+bus reader (services.arm_driver.bus_io) and its own tick (ArmDriver.step: read all four -> controllers ->
+write all four -> state blocks). Side by side, in interleaved rounds so the shared VM's load falls on every
+row alike: the four reads in sequence with the SDK's packet code, in sequence on the bus's lean path, and
+concurrently (one thread per port); then the full driver tick in sequence and concurrently. The target
+(issue 16): read + write of all four within 1 ms. On a 2-vCPU VM the four emulators' Python shares the two
+cores with the host, which no robot PC's motors do: the rows beside each other are the comparison.
 """
 
 from __future__ import annotations
@@ -43,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bauds", default="1000000,3000000,4000000", help="baud rates (default 1M,3M,4M)")
     parser.add_argument("--no-wire-model", action="store_true",
                         help="let the emulator answer at once (shows the pure software cost)")
+    parser.add_argument("--rig-buses", type=int, default=4,
+                        help="buses of the whole-rig rows (2 ALPHA-alpha pairs need 4; 0 skips them)")
+    parser.add_argument("--rig-cycles", type=int, default=2000, help="measured cycles per whole-rig row")
 
 
 def _measure(port: str, n: int, baud: int, fast: bool, cycles: int, emu) -> dict[str, float]:
@@ -74,6 +86,117 @@ def _measure(port: str, n: int, baud: int, fast: bool, cycles: int, emu) -> dict
             "over_1ms": int((dts > 1e-3).sum()), "emu_busy": st["busy_s"] / cycles,
             "emu_wire": st["wire_s"] / cycles, "bytes": (st["bytes_in"] + st["bytes_out"]) / cycles,
             "retries": retries, "cpu": cpu}
+
+
+def _drain(driver) -> None:  # noqa: ANN001
+    """Hand the tick's finished state blocks straight back to their pools (no publisher in a benchmark)."""
+    from services.arm_driver.state_block import BlockBuffer
+
+    while not driver.out.empty():
+        item = driver.out.get_nowait()
+        if isinstance(item, BlockBuffer):
+            driver.pairs[item.arm_index].block.release(item)
+
+
+def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
+    """The whole-rig rows (module docstring): ALPHA-alpha pairs on `n_buses` emulated buses."""
+    import queue
+
+    from services.arm_driver.bus_io import BusReader
+    from services.arm_driver.config import ArmConfig, RigConfig
+    from services.arm_driver.control import load_robot_config
+    from services.arm_driver.driver import ArmDriver
+    from services.arm_driver.hardware.dynamixel_bus import DynamixelBus
+    from services.arm_driver.rig import make_pair
+    from sim.dynamixel.process import EmulatorProcess
+
+    robot = load_robot_config("alpha")
+    n = len(robot.joints)
+    ids = list(range(1, n + 1))
+    baud = 4_000_000
+    emus = [EmulatorProcess(ids, baud=baud, wire_timing=wire_model) for _ in range(n_buses)]
+    buses = []
+    try:
+        for e in emus:
+            # generous timeouts: a shared VM can keep an emulator off the CPU for tens of ms
+            buses.append(DynamixelBus(e.port, ids, baud=baud, rx_timeout_ms=100.0, retries=3).connect())
+        arms = tuple(f"arm{k}" for k in range(n_buses // 2))
+        rig = RigConfig(name="bench", host="", robot="alpha", backend="dynamixel", task="", operator="none",
+                        arms=tuple(ArmConfig(a) for a in arms))
+        out: queue.SimpleQueue = queue.SimpleQueue()
+        pairs = [make_pair(i, a, rig, robot, buses[2 * i], buses[2 * i + 1], out) for i, a in enumerate(arms)]
+        driver = ArmDriver("bench", pairs, out, bus_io="sequential")
+        for p in pairs:
+            driver.set_mode(p, "teleop", reason="bench")
+        readers = {how: BusReader(pairs, how) for how in ("sequential", "concurrent")}
+        zero = np.zeros(n)
+
+        bus_faults = [0]
+
+        def bus_cycle(how: str) -> None:
+            bus_faults[0] += len(readers[how].read())  # counted and shown; the bench goes on
+            for p in pairs:
+                p.leader.write_current(zero)
+                p.follower.write_current(zero)
+
+        def tick(how: str) -> None:
+            driver.io = readers[how]
+            driver.step(driver.now_ns + 1_000_000)
+            _drain(driver)
+            for p in pairs:
+                if p.estopped:  # a fault (counted by the driver): back into teleop, as an operator would
+                    driver.set_mode(p, "teleop", reason="bench re-arm")
+
+        def lean(on: bool) -> None:
+            for b in buses:
+                b.lean_path = on
+
+        configs = [  # (label, lean path, call)
+            (f"{n_buses} buses read in sequence, SDK packets", False, lambda: bus_cycle("sequential")),
+            (f"{n_buses} buses read in sequence, lean path", True, lambda: bus_cycle("sequential")),
+            (f"{n_buses} buses read concurrently, lean path", True, lambda: bus_cycle("concurrent")),
+            ("driver tick (read, teleop, write, blocks), sequential", True, lambda: tick("sequential")),
+            ("driver tick (read, teleop, write, blocks), concurrent", True, lambda: tick("concurrent")),
+        ]
+        rounds = 10
+        per_round = max(1, cycles // rounds)
+        times = {c[0]: [] for c in configs}
+        cpu = dict.fromkeys(times, 0.0)
+        clock = time.perf_counter
+        for _label, on, call in configs:  # warm up every path
+            lean(on)
+            for _ in range(100):
+                call()
+        for _ in range(rounds):
+            for label, on, call in configs:
+                lean(on)
+                c0 = time.process_time()
+                for _ in range(per_round):
+                    t0 = clock()
+                    call()
+                    times[label].append(clock() - t0)
+                cpu[label] += time.process_time() - c0
+        faults = bus_faults[0] + sum(p.counters["bus_faults"] for p in pairs)
+        retries = sum(b.stats["retries"] for b in buses)
+        readers["concurrent"].close()
+        driver.torque_off()
+    finally:
+        for b in buses:
+            b.close()
+        for e in emus:
+            e.close()
+    wire_ms = n_buses * wire_bytes(n, True) * 10 / baud * 1e3
+    base = float(np.median(times[configs[0][0]]))
+    rows = []
+    for label, _, _ in configs:
+        t = np.array(times[label])
+        med = float(np.median(t))
+        rows.append([label, f"{med * 1e3:.3f}", f"{np.percentile(t, 10) * 1e3:.3f}",
+                     f"{cpu[label] / len(t) * 1e3:.3f}", f"{base / med:.2f}x", int((t > 1e-3).sum()),
+                     "yes" if med <= 1e-3 else "no"])
+    rows.append([f"(wire time of {n_buses} buses back to back: {wire_ms:.3f} ms; one bus alone "
+                 f"{wire_ms / n_buses:.3f} ms; bus faults {faults}, retries {retries})", *[""] * 6])
+    return rows
 
 
 def run(args: argparse.Namespace) -> int:
@@ -108,4 +231,15 @@ def run(args: argparse.Namespace) -> int:
           "process CPU time per\ncycle of the bus side (the Python cost proper). The emulator's own Python "
           "('emu python') runs inside the\nmodelled wire time. Target (DESIGN.md 10): wire calc "
           "<= 0.6 ms for 7 motors at 4 Mbps.\nThis VM is shared and freezes; quote medians.", flush=True)
+    if args.rig_buses > 0:
+        rows = rig_rows(args.rig_buses, args.rig_cycles, not args.no_wire_model)
+        print_table(
+            f"whole rig: {args.rig_buses // 2} ALPHA-alpha pair(s), {args.rig_buses} buses x 7 motors "
+            "at 4 Mbps, "
+            f"{args.rig_cycles} cycles per row in 10 interleaved rounds (ms; target: read + write of all "
+            "within 1 ms)",
+            ["cycle", "median", "p10", "host CPU", "vs SDK seq.", ">1ms", "1 kHz fits"], rows)
+        print("host CPU = this process's CPU time per cycle (all its threads). The emulators (one process "
+              "each) share this VM's\ncores with it; on a robot PC the motors cost no CPU. Compare rows "
+              "within this run.", flush=True)
     return 0
