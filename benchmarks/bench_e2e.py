@@ -201,6 +201,8 @@ def _bench_once(ckpt: Path, seconds: float, threads: int, wake_us: int, label: s
         ],
         ["model forward (server status)", st.counters.get("inferences", 0) if st else 0, f"{model:.2f}", ""],
         ["predict incl. preprocessing", "", f"{predict:.2f}", ""],
+        ["state arrival -> forward starts (server: assembly, decode wait)", "",
+         f"{st.stats.get('state_to_forward_ms_median', float('nan')):.2f}" if st else "-", ""],
         ["state arrival -> chunk published (server)", "",
          f"{st.stats.get('state_to_chunk_ms_median', float('nan')):.2f}" if st else "-", ""],
         ["e2e minus model (target <= 3 ms)", "", f"{med - model:.2f}", ""],
@@ -212,6 +214,10 @@ def _bench_once(ckpt: Path, seconds: float, threads: int, wake_us: int, label: s
     )
     if st:
         print(f"server counters: {st.counters}")
+        settings = {k.split(":", 1)[1]: v for k, v in st.stats.items() if k.startswith("setting:")}
+        engine = [k.split(":", 1)[1] for k in st.stats if k.startswith("engine:")]
+        print(f"server settings (its status): engine {', '.join(engine) or '?'}; "
+              + ", ".join(f"{k} {v:g}" for k, v in settings.items()))
     return med, model
 
 

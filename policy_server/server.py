@@ -95,22 +95,24 @@ def _device(name: str) -> str:
 
 def serve(cfg: ServeConfig, stop: threading.Event, ready: threading.Event | None = None) -> None:
     """Run the server until stop is set. Loads and warms the model BEFORE declaring liveliness."""
+    import os
+
     from policy_server.runner import PolicyRunner
     from policy_server.serving import PolicyServer
 
     device = _device(cfg.device)
+    held = False
     if cfg.wake_latency_us is not None:
         from common.realtime import hold_wake_latency
 
-        if hold_wake_latency(cfg.wake_latency_us):
+        held = bool(hold_wake_latency(cfg.wake_latency_us))
+        if held:
             log.info("holding the CPU wake-up latency at %d µs (PM QoS) while serving", cfg.wake_latency_us)
     if cfg.threads > 0:
         import torch
 
         torch.set_num_threads(cfg.threads)
     elif device == "cpu":
-        import os
-
         import torch
 
         if (os.cpu_count() or 1) <= 2 and "OMP_NUM_THREADS" not in os.environ and torch.get_num_threads() > 1:
@@ -134,6 +136,16 @@ def serve(cfg: ServeConfig, stop: threading.Event, ready: threading.Event | None
             max_frame_age_ms=cfg.max_frame_age_ms,
             stall_ms=cfg.stall_ms,
         )
+        import torch
+
+        server.settings.update({
+            "torch_threads": float(torch.get_num_threads()),
+            # -1: the kernel's own idle states (no hold asked for, or the hold refused)
+            "wake_latency_us": float(cfg.wake_latency_us) if held and cfg.wake_latency_us is not None
+            else -1.0,
+            "nice": float(os.getpriority(os.PRIO_PROCESS, 0)),
+            "cpu_count": float(os.cpu_count() or 1),
+        })
         notifier = Notifier()
         heartbeat = Heartbeat(notifier, lambda: not stop.is_set())  # the process and its loop are alive
         try:

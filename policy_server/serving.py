@@ -123,6 +123,7 @@ class RigState:
     infer_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # predict incl. preprocessing
     model_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # the network's forward alone
     e2e_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # state arrival -> chunk published
+    wait_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # state arrival -> forward starts
 
     def reject(self, reason: str) -> None:
         self.counters["obs_rejected"] += 1
@@ -160,6 +161,9 @@ class PolicyServer:
             for r in rigs
         }
         self._wake = threading.Event()
+        # How this process is set up to serve (threads, wake-up latency, priority), stated in the status so a
+        # figure can be read with the settings that produced it; serve() adds what it decided.
+        self.settings: dict[str, float] = {}
         self._entities: list[Any] = []
         self._pubs: dict[tuple[str, str], TypedPublisher] = {}
         self.state = "warming"
@@ -196,6 +200,7 @@ class PolicyServer:
         ]
         for t in self._decoders:
             t.start()
+        self.settings["decoder_threads"] = float(n_dec)
 
     # --- Zenoh callbacks: check cheaply and store; never infer or publish here ---
     def _state_cb(self, rs: RigState, arm: str):
@@ -244,6 +249,7 @@ class PolicyServer:
                 "lockstep": float(rs.lockstep), "chunk_size": float(self.cfg.chunk_size),
             }
             stats[f"engine:{self.runner.engine.mode}"] = 1.0  # which inference engine runs (inference.py)
+            stats.update({f"setting:{k}": v for k, v in self.settings.items()})
             if rs.infer_ms:
                 stats["infer_ms_last"] = float(rs.infer_ms[-1])
                 stats["infer_ms_median"] = float(np.median(rs.infer_ms))
@@ -251,6 +257,8 @@ class PolicyServer:
                 stats["model_ms_median"] = float(np.median(rs.model_ms))
             if rs.e2e_ms:
                 stats["state_to_chunk_ms_median"] = float(np.median(rs.e2e_ms))
+            if rs.wait_ms:
+                stats["state_to_forward_ms_median"] = float(np.median(rs.wait_ms))
             now = rs.now_ns()
             last = rs.last_planned
             if last is not None and now is not None:
@@ -403,6 +411,7 @@ class PolicyServer:
             rs.infer_ms.append(infer_ms)
             rs.model_ms.append(ch.infer_s * 1e3)
             rs.e2e_ms.append((time.perf_counter() - arrival) * 1e3)
+            rs.wait_ms.append((t - arrival) * 1e3)
             rs.last_obs_t, rs.last_infer_wall = obs.t_ns, t
             if published:
                 rs.last_planned = PlannedChunk(ch.obs_t_ns, ch.t0_ns, self.cfg.chunk_size, ch.dt_ns)

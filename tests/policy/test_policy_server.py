@@ -172,6 +172,11 @@ def test_server_answers_observation_and_rejects_mismatch(server, tiny_ckpt, epis
     assert st.counters["inferences"] >= 1 and st.state in ("ready", "serving")
     # the status names the inference engine that runs (the fastest installed one on this CPU)
     assert [k for k in st.stats if k.startswith("engine:")] == [f"engine:{runner.engine.mode}"], st.stats
+    # ... and how it is set up to serve: the threads, the wake-up latency hold and the priority it runs at
+    for setting in ("torch_threads", "decoder_threads", "wake_latency_us", "nice"):
+        assert f"setting:{setting}" in st.stats, st.stats
+    assert st.stats["setting:torch_threads"] >= 1 and st.stats["setting:decoder_threads"] >= 1
+    assert st.stats["state_to_forward_ms_median"] <= st.stats["state_to_chunk_ms_median"]
     chunks.undeclare()
 
 
