@@ -74,13 +74,22 @@ def _tiny_checkpoint(folder: Path) -> Path:
     )
 
 
-def bench(checkpoint: Path | None, seconds: float, threads: int) -> None:
+def bench(checkpoint: Path | None, seconds: float, threads: int, compare: bool = False) -> None:
     with tempfile.TemporaryDirectory(prefix="bench_e2e_") as tmp:
         ckpt = checkpoint or _tiny_checkpoint(Path(tmp))
         rows = []
-        for label, wake in (("kernel default idle (--wake-latency-us -1)", -1),
-                            ("as deployed: wake-latency hold 0 us", 0)):
-            rows.append((label, *_bench_once(ckpt, seconds, threads, wake, label)))
+        passes: list[tuple[str, int, int, tuple[str, ...]]] = [
+            ("kernel default idle (--wake-latency-us -1)", -1, threads, ()),
+            ("as deployed: wake-latency hold 0 us", 0, threads, ()),
+        ]
+        if compare:
+            other = 2 if threads == 1 else 1
+            passes += [(f"hold 0 us, {other} torch threads", 0, other, ()),
+                       ("hold 0 us, frames decoded on the loop thread (--decoders 0)", 0, threads,
+                        ("--decoders", "0")),
+                       ("hold 0 us, one decoder thread (--decoders 1)", 0, threads, ("--decoders", "1"))]
+        for label, wake, n_threads, extra in passes:
+            rows.append((label, *_bench_once(ckpt, seconds, n_threads, wake, label, extra)))
     print_table(
         "end to end: side by side (same checkpoint, same load)",
         ["server", "obs -> chunk ms", "model ms", "e2e minus model ms", "target", "verdict"],
@@ -89,7 +98,8 @@ def bench(checkpoint: Path | None, seconds: float, threads: int) -> None:
     )
 
 
-def _bench_once(ckpt: Path, seconds: float, threads: int, wake_us: int, label: str) -> tuple[float, float]:
+def _bench_once(ckpt: Path, seconds: float, threads: int, wake_us: int, label: str,
+                extra: tuple[str, ...] = ()) -> tuple[float, float]:
     """One pass; prints its table and returns (median obs -> chunk ms, median model forward ms)."""
     import cv2
 
@@ -115,6 +125,11 @@ def _bench_once(ckpt: Path, seconds: float, threads: int, wake_us: int, label: s
                 ep,
                 "--threshold",
                 "1.0",
+                "--wake-latency-us",
+                str(wake_us),
+                "--threads",
+                str(threads),
+                *extra,
             ],
             env=env,
             stdout=subprocess.DEVNULL,
@@ -227,6 +242,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--seconds", type=float, default=10.0, help="how long to publish observations (default 10)"
     )
     p.add_argument("--threads", type=int, default=1, help="torch threads in the server (default 1)")
+    p.add_argument("--compare", action="store_true",
+                   help="also run the other torch thread count and the decoder placements (0, 1 threads), "
+                        "side by side, to choose them by measurement")
     p.add_argument("--stand-in", metavar="ENDPOINT", help=argparse.SUPPRESS)
     p.add_argument("--n", type=int, default=1000, help=argparse.SUPPRESS)
     p.add_argument("--timeout", type=float, default=60.0, help=argparse.SUPPRESS)
@@ -235,7 +253,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.stand_in:
         return stand_in(args.stand_in, args.n, args.timeout)
-    bench(args.checkpoint, args.seconds, args.threads)
+    bench(args.checkpoint, args.seconds, args.threads, args.compare)
     return 0
 
 

@@ -54,6 +54,7 @@ class ServeConfig:
     max_rate_hz: float = 0.0
     max_frame_age_ms: float = 250.0
     threads: int = 0  # torch CPU threads; 0: torch's default, but 1 on a machine with <= 2 cores
+    decoders: int = -1  # frame decoder threads; -1: one per camera stream, up to the cores; 0: the loop's
     stall_ms: float = 20.0  # a rig clock stopped this long with its observation unanswered: answer it
     # PM QoS wake-latency hold (common/realtime.hold_wake_latency): an idle CPU that polls instead of
     # halting answers the next observation without a cold wake-up. -1 (None here): leave the kernel's default.
@@ -135,6 +136,7 @@ def serve(cfg: ServeConfig, stop: threading.Event, ready: threading.Event | None
             max_rate_hz=cfg.max_rate_hz,
             max_frame_age_ms=cfg.max_frame_age_ms,
             stall_ms=cfg.stall_ms,
+            decoders=None if cfg.decoders < 0 else cfg.decoders,
         )
         import torch
 
@@ -179,6 +181,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="torch CPU threads (default torch's; 1 is often faster on a busy 2-core machine)",
     )
     p.add_argument(
+        "--decoders",
+        type=int,
+        help="frame decoder threads (default -1: one per camera stream up to the core count; 0: decode on "
+        "the inference loop's thread when an observation is assembled)",
+    )
+    p.add_argument(
         "--wake-latency-us",
         type=int,
         help="hold the CPUs' wake-up latency at this many µs while serving (PM QoS; default 0 where "
@@ -204,6 +212,7 @@ POLICY_KEYS = (
     "max_frame_age_ms",
     "stall_ms",
     "threads",
+    "decoders",
 )
 
 
@@ -260,6 +269,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
             ("threshold", args.threshold),
             ("max_rate_hz", args.max_rate_hz),
             ("threads", args.threads),
+            ("decoders", args.decoders),
             ("wake_latency_us", args.wake_latency_us),  # -1 becomes None in ServeConfig
         )
         if v is not None

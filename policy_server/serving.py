@@ -150,7 +150,10 @@ class PolicyServer:
         max_rate_hz: float = 0.0,
         max_frame_age_ms: float = 250.0,
         stall_ms: float = 20.0,
+        decoders: int | None = None,
     ) -> None:
+        """decoders: frame decoder threads (None: one per camera stream, up to the core count; 0: frames are
+        decoded on the loop thread when an observation is assembled)."""
         self.runner, self.cfg, self.session = runner, runner.cfg, session
         self.schedule = schedule or ChunkSchedule()
         self.max_rate_hz = max_rate_hz
@@ -193,7 +196,8 @@ class PolicyServer:
         # One decoder per camera stream, up to the core count: the cameras of one observation arrive
         # together, and OpenCV decodes without the GIL, so they decode side by side instead of in a queue
         # (two 640x360 JPEGs: ~0.6 ms instead of ~1.2 ms before the forward can start, on this 2-core VM).
-        n_dec = max(1, min(len(self.rigs) * len(self.cfg.cameras), os.cpu_count() or 1))
+        n_dec = (max(1, min(len(self.rigs) * len(self.cfg.cameras), os.cpu_count() or 1)) if decoders is None
+                 else max(0, decoders))
         self._decoders = [
             threading.Thread(target=self._decode_loop, name=f"policy-frame-decoder-{i}", daemon=True)
             for i in range(n_dec)
@@ -229,9 +233,10 @@ class PolicyServer:
             rs.counters["frames"] += 1
             with rs.lock:
                 rs.window.add_frame(cam, msg)
-            with self._decode_cond:
-                self._decode_pending[(rs.rig, cam)] = None
-                self._decode_cond.notify_all()
+            if self._decoders:  # else decoded on the loop thread, when an observation needs it
+                with self._decode_cond:
+                    self._decode_pending[(rs.rig, cam)] = None
+                    self._decode_cond.notify_all()
             if rs.lockstep:
                 self._wake.set()  # a paused world's frame may be what a due observation waits for
 
@@ -357,6 +362,8 @@ class PolicyServer:
 
     def _decoded(self, rs: RigState, cam: str, f: CameraFrame) -> np.ndarray | None:
         """The image of frame f: from the decoder thread (normally done or nearly done with it) or here."""
+        if not self._decoders:
+            return self._decode_into(rs, cam, f)
         with self._decode_cond:
             ready = self._decode_cond.wait_for(
                 lambda: rs.decoded.get(cam, (None, None))[0] == f.t_ns, timeout=0.02
