@@ -180,13 +180,16 @@ def test_server_answers_observation_and_rejects_mismatch(server, tiny_ckpt, epis
     chunks.undeclare()
 
 
-def test_one_server_batches_two_rigs(tiny_ckpt, episodes, zenoh_pair, wait_for):
-    """Two rigs whose requests coincide are answered by ONE forward (step() publishes both chunks)."""
+@pytest.mark.parametrize("decoders", [None, 0])
+def test_one_server_batches_two_rigs(tiny_ckpt, episodes, zenoh_pair, wait_for, decoders):
+    """Two rigs whose requests coincide are answered by ONE forward (step() publishes both chunks), with
+    frames decoded on decoder threads (the default) or on the loop thread (decoders=0)."""
     from policy_server.serving import PolicyServer
 
     srv_session, rig_session = zenoh_pair
     runner = PolicyRunner(tiny_ckpt, warmup_batches=(1, 2))
-    server = PolicyServer(runner, srv_session, ["ra", "rb"])
+    server = PolicyServer(runner, srv_session, ["ra", "rb"], decoders=decoders)
+    assert len(server._decoders) == (0 if decoders == 0 else min(4, os.cpu_count() or 1))  # 2 rigs x 2 cameras
     server.start()
     ep = episodes[2]
     f = ep.follower[5].astype(np.float64)
