@@ -189,7 +189,8 @@ def test_one_server_batches_two_rigs(tiny_ckpt, episodes, zenoh_pair, wait_for, 
     srv_session, rig_session = zenoh_pair
     runner = PolicyRunner(tiny_ckpt, warmup_batches=(1, 2))
     server = PolicyServer(runner, srv_session, ["ra", "rb"], decoders=decoders)
-    assert len(server._decoders) == (0 if decoders == 0 else min(4, os.cpu_count() or 1))  # 2 rigs x 2 cameras
+    # one decoder per camera stream (2 rigs x 2 cameras), up to the core count
+    assert len(server._decoders) == (0 if decoders == 0 else min(4, os.cpu_count() or 1))
     server.start()
     ep = episodes[2]
     f = ep.follower[5].astype(np.float64)
