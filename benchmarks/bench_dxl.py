@@ -64,7 +64,8 @@ def _measure(port: str, n: int, baud: int, fast: bool, cycles: int, emu) -> dict
     ids = list(range(1, n + 1))
     pos, vel, cur = np.zeros(n), np.zeros(n), np.zeros(n)
     zero = np.zeros(n)
-    with DynamixelBus(port, ids, baud=baud, fast_sync_read=fast, rx_timeout_ms=50.0, retries=3) as bus:
+    with DynamixelBus(port, ids, baud=baud, fast_sync_read=fast, rx_timeout_ms=50.0, retries=3,
+                      setup_timeout_ms=200.0) as bus:
         bus.set_mode(OperatingMode.CURRENT)
         bus.enable()
         for _ in range(200):
@@ -114,12 +115,15 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
     n = len(robot.joints)
     ids = list(range(1, n + 1))
     baud = 4_000_000
-    emus = [EmulatorProcess(ids, baud=baud, wire_timing=wire_model) for _ in range(n_buses)]
+    # the emulators sleep instead of spinning before a reply is due: four spinning processes would take the
+    # two cores from the host under test (replies come a little late, never early)
+    emus = [EmulatorProcess(ids, baud=baud, wire_timing=wire_model, spin_s=0.0) for _ in range(n_buses)]
     buses = []
     try:
         for e in emus:
             # generous timeouts: a shared VM can keep an emulator off the CPU for tens of ms
-            buses.append(DynamixelBus(e.port, ids, baud=baud, rx_timeout_ms=100.0, retries=3).connect())
+            buses.append(DynamixelBus(e.port, ids, baud=baud, rx_timeout_ms=100.0, retries=3,
+                                      setup_timeout_ms=200.0).connect())
         arms = tuple(f"arm{k}" for k in range(n_buses // 2))
         rig = RigConfig(name="bench", host="", robot="alpha", backend="dynamixel", task="", operator="none",
                         arms=tuple(ArmConfig(a) for a in arms))

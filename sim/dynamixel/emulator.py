@@ -132,7 +132,12 @@ class DxlEmulator:
 
     def __init__(self, ids: Iterable[int], *, baud: int = 57_600, fast_sync_read: bool = True,
                  wire_timing: bool = False, params: LoadParams | None = None,
-                 initial_positions: Iterable[float] | None = None, link: str | None = None) -> None:
+                 initial_positions: Iterable[float] | None = None, link: str | None = None,
+                 spin_s: float = 2e-4) -> None:
+        """spin_s: with wire timing, the last stretch before a reply is due is spun instead of slept (a sleep
+        overshoots by more than a 4 Mbps byte). 0 sleeps all the way: replies come somewhat late, never early,
+        and an emulator costs no CPU while it waits, which matters where several share a small machine's
+        cores with the host under test (bench dxl's whole-rig rows)."""
         if baud not in _BAUD_VALUE:
             raise ValueError(f"baud {baud} is not an XM430 rate (allowed: {sorted(_BAUD_VALUE)})")
         ids = list(ids)
@@ -153,6 +158,7 @@ class DxlEmulator:
         self._t_phys = time.perf_counter()
         self._bus_free = 0.0
         self._default_baud = baud
+        self.spin_s = spin_s
 
     # ---- lifecycle ----
     def start(self) -> DxlEmulator:
@@ -269,6 +275,7 @@ class DxlEmulator:
             m.advance(dt)
 
     def _serve(self) -> None:
+        _tight_timer_slack()
         reader = P.PacketReader()
         last_rx = 0.0
         while not self._stop.is_set():
@@ -322,7 +329,7 @@ class DxlEmulator:
                 st.wire_s += len(data) * byte_s
                 st.bytes_out += len(data)
                 self._bus_free = t
-                _sleep_until(t)
+                _sleep_until(t, self.spin_s)
                 os.write(self._master, data)
         else:
             for _, data in replies:
@@ -500,14 +507,27 @@ class DxlEmulator:
                 m.write(address, bytes(prm[k + 1:k + 1 + length]))
 
 
-def _sleep_until(t: float) -> None:
-    """Sleep, then spin the last 200 µs: time.sleep alone overshoots by far more than a 4 Mbps byte."""
+def _sleep_until(t: float, spin_s: float = 2e-4) -> None:
+    """Sleep, then spin the last `spin_s`: time.sleep alone overshoots by far more than a 4 Mbps byte."""
     while True:
         rem = t - time.perf_counter()
         if rem <= 0.0:
             return
-        if rem > 3e-4:
-            time.sleep(rem - 2e-4)
+        if spin_s <= 0.0:
+            time.sleep(rem)
+        elif rem > spin_s + 1e-4:
+            time.sleep(rem - spin_s)
+
+
+def _tight_timer_slack() -> None:
+    """1 µs timer slack for this thread (Linux prctl PR_SET_TIMERSLACK; the default 50 µs would make every
+    modelled reply that much later). Best effort: elsewhere the default stays."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK, ns
+    except (OSError, AttributeError):
+        pass
 
 
 REGISTER_NAMES = tuple(BY_NAME)
