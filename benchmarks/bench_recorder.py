@@ -1,11 +1,9 @@
-"""`biact bench recorder`: the recorder at the paper's load and above, and its CPU cost per message next to
-a bare
-MCAP writer on the same messages.
+"""`biact bench recorder`: the recorder at the paper's load and above, and its CPU cost per message next to a
+bare MCAP writer on the same messages.
 
 Load unit (1x, "the paper's"): 2 leader/follower pairs x 100 state blocks/s (10 samples of 7 joints each, i.e.
 1 kHz) + 4 cameras x 100 Hz 640x360 JPEG of about 60 KB. A multiple m runs 2m pairs and 4m cameras, each at
-the
-nominal rate, so every stream stays realistic.
+the nominal rate, so every stream stays realistic.
 
 1. CPU per message, in-process on pre-encoded messages: the recorder's writer path (decode, MCAP write,
    Foxglove views) for each camera storage layout, against mcap.Writer.add_message alone: "foxglove" stores

@@ -43,9 +43,8 @@ STAGES = ("pick", "move", "place")
 # ACT's temporal ensembling in the arm driver's chunk executor: every chunk that covers now is averaged with
 # weights exp(-m*i), oldest first. The lockstep world pauses every 0.1 s of sim time and the policy server
 # answers each pause, so a new 100-row chunk arrives every 10 rows and about ten overlap; m = 0.1 per chunk
-# is ACT's 0.01 per step. Measured with `biact eval --threshold 0.9` (a chunk every 10 rows, as here) on the
-# tiny k = 100 preset trained on the demo's 20 recordings: 20/20 full successes ensembled, 0/20 with the
-# plain takeover blend, which only ever executes the first 10 rows of each plan, the ones that lag most.
+# is ACT's 0.01 per step. Without it the plain takeover blend only ever executes the first 10 rows of each
+# plan, the ones that lag most, and the demo's policy fails (docs/choices.md).
 ENSEMBLE_M = 0.1
 # sim seconds an autonomous episode holds at home between the scene's reset and the switch to autonomous
 # (RigClient.run_episode says why); the world runs unpaced while it holds, so this costs little wall time
@@ -425,9 +424,7 @@ def evaluate(args: argparse.Namespace, out: Path, ckpt: Path, episodes: int) -> 
         # at the model's zero pose, which the policy never saw. The hand acts on the
         # leader in teleop only (SimBackend._drive_leader), so in autonomous mode it does nothing: the
         # follower moves on the policy's chunks alone, and the policy sees only the follower's state and the
-        # two camera images. Measured with one k = 100 checkpoint, 5 episodes: 1/5 full successes from the
-        # zero pose; from home 4/5 and 2/5 (two runs) with the reset race of RigClient.run_episode, 5/5
-        # without it.
+        # two camera images; from the zero pose it fails most episodes (docs/choices.md).
         operator="scripted",
         camera_fps=args.camera_fps,
         camera_size=args.camera_size,
@@ -488,10 +485,8 @@ def run(args: argparse.Namespace) -> int:
         episodes, steps, eval_eps = 2, 150, 1
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    # Seconds, from runs on the 2-core VM: ~9.5 s per 8 s teleop episode (paced to real time), ~0.175 s per
-    # tiny (k = 100) training step with validation, an autonomous episode ~5.5 s when it places the ball in
-    # ~7.5 s of sim and ~10 s when it runs to eval_seconds, plus service start-ups. The default run took
-    # 12.4 min (20 episodes, 3000 steps, 5 autonomous episodes).
+    # A rough wall-time hint for the user, in seconds per item on a 2-core machine (teleop is paced to real
+    # time; training and autonomous episodes depend on the CPU); the real times are printed as they run.
     est = 30 + episodes * 9.5 + steps * 0.175 + eval_eps * (args.eval_seconds * 0.5 + 3) + 20
     print(
         f"biact demo: the whole loop on the loopback sim deployment (output in {out}/)\n"

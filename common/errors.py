@@ -1,6 +1,5 @@
 """The project's error types. Every error a user can cause derives from BiactError, which the CLI prints as
-one
-clear line instead of a traceback."""
+one clear line instead of a traceback."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Fixed-rate loops (after openpilot's common/realtime.py, without its platform imports).
 
 `RateKeeper(rate_hz)` paces a loop on a fixed grid of deadlines: `keep_time()` sleeps until shortly before
-the next deadline and spins the rest (time.sleep alone overshoots by ~50-100 µs on Linux), then moves the
+the next deadline and spins the rest (time.sleep alone overshoots by tens of µs on Linux), then moves the
 deadline forward by exactly one period, so there is no drift. A tick that wakes more than half a period
 late counts as a missed deadline. A tick so late that the next grid deadline has already passed RE-BASES
 the grid on now: after a VM freeze or a GC pause the loop continues at its normal period instead of firing
@@ -11,24 +11,22 @@ slightly late tick would instead turn that latency into a long period on every t
 measures, for loops paced by their input (policy server, recorder).
 
 Spinning is OFF by default. With the timer slack cut to 1 ns (reduce_timer_slack, applied by the first
-keep_time) a sleep overshoots by ~25 µs here, which the fixed grid absorbs, so the median period is exact
-without a spin. Measured on this shared 2-core VM under load, interleaved with a bare sleep loop: ticks over
-1.5 ms were 1.1x the bare loop's with no spin but 1.5x with a 50-100 µs spin and 2-5x with 300 µs, because
-a task that stays awake longer each tick is preempted more often by the other runnable tasks. On an
-isolated core, pass spin_s (the longest spin; the spin used adapts to the measured sleep overshoot).
+keep_time) a sleep overshoots little, which the fixed grid absorbs, so the median period is exact without a
+spin. On a shared CPU a spin makes misses worse, not better: a task that stays awake longer each tick is
+preempted more often by the other runnable tasks (docs/choices.md has the measurement). On an isolated core,
+pass spin_s (the longest spin; the spin used adapts to the measured sleep overshoot).
 
 Real periods are kept in a preallocated ring so `stats()` can report a median and counts without allocating
 per tick. `config_realtime_process()` asks for SCHED_FIFO and CPU affinity, and quietly does without when
-the process is not permitted (on this VM SCHED_FIFO does not help anyway; see FACTS.md).
+the process is not permitted (under a hypervisor it may not help at all).
 
 `hold_wake_latency(us)` is the other half of a real-time host setup (cyclictest does it by default): a PM QoS
-request through /dev/cpu_dma_latency that keeps every CPU out of idle states slower to leave than `us`. With
-0 the idle CPUs poll instead of halting. On this VM a halted vCPU wakes into cold caches: a state block's
-decode cost 60-70 µs on a subscriber woken 100 times a second against 9 µs in a hot loop, the 1 kHz loop
-missed 5 ticks in 5 s instead of ~40, and the policy server's tiny forward fell from ~7 to ~5 ms. The price
-is power (idle CPUs spin), so it is a per-host setting (hosts.<name>.wake_latency_us, -1 leaves the kernel's
-default). The request lives exactly as long as the open file: the kernel drops it when the process exits or
-crashes, so it can never outlive the service.
+request through /dev/cpu_dma_latency that keeps every CPU out of idle states slower to leave than `us`. With 0
+the idle CPUs poll instead of halting. A halted (v)CPU wakes into cold caches, so a subscriber woken 100 times
+a second pays several times the hot-loop cost of a decode, and the 1 kHz loop misses more ticks
+(docs/choices.md). The price is power (idle CPUs spin), so it is a per-host setting
+(hosts.<name>.wake_latency_us, -1 leaves the kernel's default). The request lives exactly as long as the open
+file: the kernel drops it when the process exits or crashes, so it can never outlive the service.
 """
 
 from __future__ import annotations
@@ -52,9 +50,9 @@ _wake_hold: tuple[int, int] | None = None  # (fd, µs) of this process's PM QoS 
 
 
 def reduce_timer_slack() -> bool:
-    """Set this thread's timer slack to 1 ns (Linux prctl). With the default 50 µs slack every sleep
-    overshoots by ~70 µs here; with 1 ns it is ~25 µs, so the loop can spin for much less. Per-thread and
-    harmless; False where unsupported."""
+    """Set this thread's timer slack to 1 ns (Linux prctl). The default 50 µs slack lets the kernel
+    batch a sleep's wake-up that much late on top of its own latency, so the loop would have to spin for
+    longer. Per-thread and harmless; False where unsupported."""
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         return libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0

@@ -130,8 +130,9 @@ def open_session(cfg: TransportConfig | zenoh.Config | None = None) -> zenoh.Ses
 class TypedPublisher:
     """A declared publisher of biact messages on one key.
 
-    reliable/block: RELIABLE + congestion BLOCK lost nothing through VM freezes here, DROP + express lost a
-    few % (FACTS.md), so state and commands default to it; cameras may choose block=False to shed load.
+    reliable/block: RELIABLE + congestion BLOCK rides out a VM freeze or a slow subscriber by waiting, where
+    DROP + express loses samples, so state and commands default to it; cameras may choose block=False to
+    shed load.
     """
 
     def __init__(
@@ -226,7 +227,7 @@ class TypedSubscriber:
         self._queue_size = max(1, int(queue_size))
         self._cond = threading.Condition()
         # A key without wildcards only ever delivers samples on itself: pass it along instead of building
-        # str(sample.key_expr) per sample (~9 µs of the ~100 µs a state block cost on a cold subscriber).
+        # str(sample.key_expr) per sample (a real share of a state block's cost: docs/choices.md).
         self._fixed_key: str | None = None if any(c in key for c in "*$") else key
         # ...and its expectation (schema, rig, name) once, for the per-message key check
         self._expect: keys.Expected | None = None

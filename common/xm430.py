@@ -1,9 +1,8 @@
 """DYNAMIXEL XM430-W350 facts shared by every backend: the Protocol 2.0 control table and the unit
 conversions.
 
-Data only. Source: ROBOTIS e-manual (docs/en/dxl/x/xm430-w350.md); see shared/reference/FACTS.md. SimBus and
-the
-protocol emulator (sim/) quantize with exactly these constants, so sim data looks like hardware data.
+Data only. Source: ROBOTIS e-manual (docs/en/dxl/x/xm430-w350.md); the units are in docs/physics.md §1. SimBus
+and the protocol emulator (sim/) quantize with exactly these constants, so sim data looks like hardware data.
 """
 
 from __future__ import annotations

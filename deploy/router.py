@@ -13,8 +13,8 @@ ACL (DESIGN.md 9, "Security"), default deny, enforced on every message a link br
   another host (whatever its role) gets the rights of nothing, because the only non-loopback sessions a
   router accepts rights for are the other routers (common name "router");
 - everyone may subscribe and query; only the roles this host runs may put, each on its own keys (the policy
-  server chunks, operators commands and episode events, drivers state, clock, world and episode marks,
-  cameras frames);
+  server chunks, operators commands and episode events, drivers state, clock, world and episode marks, cameras
+  frames);
 - presence: only a service's own role may hold its liveliness token `biact/<rig>/alive/<service>` and its
   status queryable `biact/<rig>/status/<service>` and answer on it (issue 12, finding 9: a camera could
   otherwise pose as the policy server);

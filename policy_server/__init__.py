@@ -13,8 +13,7 @@ Entry points (importing this package imports nothing heavy; torch loads with the
 
 import os
 
-# OpenMP threads that spin while waiting make torch ~15x slower when the CPU is shared (measured here: a
-# tiny training step took 1454 ms with 2 spinning threads, 100 ms with passive waiting, 58 ms with one
-# thread), and they steal the core the 1 kHz arm loop needs. Set before torch is first imported
+# OpenMP threads that spin while waiting make torch many times slower when the CPU is shared
+# (docs/choices.md), and they steal the core the 1 kHz arm loop needs. Set before torch is first imported
 # (setdefault: the user's setting wins).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

@@ -1,18 +1,14 @@
 """Configuration of Bi-ACT and its baselines: one dataclass, presets as named constructors, checked at
 creation.
 
-The architecture fields are the ACT defaults (DESIGN.md 8, FACTS "ACT and LeRobot defaults"). The robot fields
-(arms, joints, cameras, image size) are not chosen by hand: `with_robot()` fills them from the data, so a
-model's
-input and output sizes always come from the robot it was trained on (15 for OpenMANIPULATOR-X = 3 x 5 joints,
-42
-for bimanual ALPHA-alpha = 3 x 14).
+The architecture fields are the ACT defaults (DESIGN.md 8; ACT's and LeRobot's published defaults). The
+robot fields (arms, joints, cameras, image size) are not chosen by hand: `with_robot()` fills them from the
+data, so a model's input and output sizes always come from the robot it was trained on (15 for
+OpenMANIPULATOR-X = 3 x 5 joints, 42 for bimanual ALPHA-alpha = 3 x 14).
 
-State layout (both the follower input and the leader output): field-major, `[field0(J_total),
-field1(J_total), ...]`
-with the fields of the variant (`pos, vel, tau` or just `pos`) and joints in the order of `joints`, which is
-the
-Episode100 order `"<arm>/<joint>"`, arms concatenated.
+State layout (both the follower input and the leader output): field-major, `[field0(J_total), field1(J_total),
+...]` with the fields of the variant (`pos, vel, tau` or just `pos`) and joints in the order of `joints`,
+which is the Episode100 order `"<arm>/<joint>"`, arms concatenated.
 """
 
 from __future__ import annotations
@@ -135,21 +131,16 @@ class BiActConfig:
     @classmethod
     def tiny(cls, **overrides: Any) -> BiActConfig:
         """Trains on a 2-core CPU in minutes: 64x112 images, d_model 64, k = 100 (the paper's 1 s chunk), and
-        a narrow ResNet18 (the same
-        BasicBlock x [2,2,2,2] layout with 16 stem channels instead of 64, so 16/32/64/128 per stage, about
-        0.7 M
-        backbone parameters instead of 11 M; no ImageNet weights exist for that width, so it starts
-        random)."""
+        a narrow ResNet18 (the same BasicBlock x [2,2,2,2] layout with 16 stem channels instead of 64, so
+        16/32/64/128 per stage, about 0.7 M backbone parameters instead of 11 M; no ImageNet weights exist for
+        that width, so it starts random)."""
         base: dict[str, Any] = dict(
             preset="tiny",
             image_size=(64, 112),
-            # k = 100 rows (1 s at 100 Hz), as in the paper, not 20. Measured on the 20 recordings of
-            # `biact demo` (seeds 0-19), 3000 steps, `biact eval --render-size 180x320` on foam_ball
-            # seeds 1000-1009 (all stages / 10): with temporal ensembling (m = 0.1 per chunk) and a new
-            # chunk every 10 rows, k = 20: 1, k = 50: 7, k = 100: 10 (and 20/20 on seeds 1000-1019);
-            # with the plain blend and a new chunk every k/2 rows, k = 20: 0/3, k = 50: 4, k = 100: 10.
-            # Short chunks hesitate at the ball: the state while the hand closes looks like the approach's,
-            # and a 0.2 s plan cannot carry the policy through that pause (ACT's argument for chunking).
+            # k = 100 rows (1 s at 100 Hz), as in the paper: shorter chunks scored far worse on the
+            # demo's recordings (docs/choices.md). Short chunks hesitate at the ball: the state while the
+            # hand closes looks like the approach's, and a 0.2 s plan cannot carry the policy through that
+            # pause (ACT's argument for chunking).
             chunk_size=100,
             d_model=64,
             n_heads=4,
@@ -165,19 +156,16 @@ class BiActConfig:
             lstm_layers=1,
             kl_weight=10.0,
             # 1e-3 after a 50-step linear warmup, then cosine decay to 1e-4. Without the warmup this
-            # post-norm transformer is wrecked by its first full-size Adam steps (measured on 10 recorded
-            # pick-place episodes: biact stalled at L1 ~0.6 with angles no better than predicting the mean,
-            # with or without vel/tau in the inputs, and biact-noforce failed the same way with seed 1).
-            # With the warmup, 1e-3 beat 3e-4 in all four runs compared (2 seeds x 300 steps, 1500 steps).
+            # post-norm transformer is wrecked by its first full-size Adam steps: it stalls at predicting
+            # the mean angle (docs/choices.md).
             lr=1e-3,
             lr_backbone=1e-3,
             lr_schedule="cosine",
             warmup_steps=50,
             weight_decay=1e-4,
             batch_size=16,
-            # frame_lag_max stays 0 here. Tried 3 (100 ms at the demo's 30 Hz cameras), for frames that
-            # lag the state: same data and steps, `biact eval` 10/10 either way; `biact demo --checkpoint`
-            # 4/5 with it vs 5/5 without (the demo's live gap was its episode start, not stale frames).
+            # frame_lag_max stays 0 here: training on lagged frames did not help the demo, whose live gap
+            # was its episode start, not stale frames (docs/choices.md).
         )
         base.update(overrides)
         return cls(**base)

@@ -36,8 +36,8 @@ MODES = ("auto", "eager", "bf16", "graph", "compile", *EXPORTED)
 
 
 def cpu_bf16_supported() -> bool:
-    """Whether oneDNN runs bf16 natively here (AVX512-BF16 / AMX): then CPU bf16 autocast is ~2.7x faster
-    than fp32 for the paper model (measured on this VM: 171 vs 462 ms, 1 thread)."""
+    """Whether oneDNN runs bf16 natively here (AVX512-BF16 / AMX). Only then is CPU bf16 autocast faster
+    than fp32; without it bf16 is emulated and slower (docs/choices.md)."""
     try:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except Exception:  # noqa: BLE001 - private API; absent means no

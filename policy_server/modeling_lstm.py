@@ -1,10 +1,8 @@
 """The `lstm` baseline: bilateral imitation learning with an LSTM that predicts the next leader state.
 
 As in Sakaino et al.'s bilateral IL, the LSTM maps the current state to the leader state one step ahead. Here
-it
-is unrolled k steps autoregressively from one observation, so it trains on the same chunks (same masked L1)
-and
-serves through the same chunk interface as Bi-ACT:
+it is unrolled k steps autoregressively from one observation, so it trains on the same chunks (same masked L1)
+and serves through the same chunk interface as Bi-ACT:
 
     images [B,N,H,W,3] -> shared ResNet18 -> global average pool -> [B, N*C]  \
     state [B, Ds] (normalized) -------------------------------------------------> MLP -> h0, c0 per layer

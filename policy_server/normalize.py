@@ -3,10 +3,8 @@
 Angles (rad), velocities (rad/s) and torques (N*m) differ by orders of magnitude, so each input and output
 dimension is standardized with statistics from the training episodes. The std has a floor of 1e-2 (as ACT and
 LeRobot do): a joint that never moved in the data (a locked wrist) would otherwise blow up tiny noise into
-huge
-normalized values. The stats live as buffers in the module, hence in model.safetensors, and are also written
-to
-config.json so a person can read them.
+huge normalized values. The stats live as buffers in the module, hence in model.safetensors, and are also
+written to config.json so a person can read them.
 """
 
 from __future__ import annotations

@@ -8,8 +8,7 @@ Observation contract (shared by the Zenoh server and in-process sim evaluation):
 
 `check()` returns the reason an observation must not reach the model (wrong arms, joint count, non-finite
 values, missing cameras, wrong image shape), or None. The server counts rejections and shows the last reason
-in
-status; the runner raises ObservationError.
+in status; the runner raises ObservationError.
 """
 
 from __future__ import annotations

@@ -78,8 +78,7 @@ def check_episodes(episodes: Sequence[EpisodeLike], cameras: Sequence[str]) -> N
 
 class ChunkDataset:
     """Indexable samples (see module docstring) over a list of episodes. Images are resized once, shared by
-    the
-    DABI phases of one file (they share the image arrays)."""
+    the DABI phases of one file (they share the image arrays)."""
 
     def __init__(self, episodes: Sequence[EpisodeLike], cfg: BiActConfig, *, augment: bool = False,
                  seed: int = 0) -> None:

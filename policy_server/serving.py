@@ -188,7 +188,7 @@ class PolicyServer:
         self._tokens: list[Any] = []
         # One decoder per camera stream, up to the core count: the cameras of one observation arrive
         # together, and OpenCV decodes without the GIL, so they decode side by side instead of in a queue
-        # (two 640x360 JPEGs: ~0.6 ms instead of ~1.2 ms before the forward can start, on this 2-core VM).
+        # and the forward starts sooner (docs/choices.md).
         n_dec = max(1, min(len(self.rigs) * len(self.cfg.cameras), os.cpu_count() or 1))
         self._decoders = [
             threading.Thread(target=self._decode_loop, name=f"policy-frame-decoder-{i}", daemon=True)

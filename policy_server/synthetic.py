@@ -2,13 +2,10 @@
 about task success).
 
 Each episode is a smooth reach: the leader's joints follow a minimum-jerk move from a home pose to a target
-that
-depends on the episode, the follower tracks the leader with a 20 ms lag (bilateral tracking), velocities are
-the
-time derivatives, and the torques are gravity-like (cos of the shoulder angle) plus a contact term while the
-gripper is closed, scaled by a per-episode object mass. One camera shows a bright square at the target
-position,
-another moves with the arm, so the images carry the information the policy needs.
+that depends on the episode, the follower tracks the leader with a 20 ms lag (bilateral tracking), velocities
+are the time derivatives, and the torques are gravity-like (cos of the shoulder angle) plus a contact term
+while the gripper is closed, scaled by a per-episode object mass. One camera shows a bright square at the
+target position, another moves with the arm, so the images carry the information the policy needs.
 """
 
 from __future__ import annotations

@@ -212,7 +212,7 @@ def make_optimizer(policy: Any) -> Any:
         {"params": [p for p in policy.parameters() if id(p) in bb_params], "lr": cfg.lr_backbone},
     ]
     groups = [g for g in groups if g["params"]]
-    try:  # the fused kernel: one pass over all parameters, not a Python loop (5x faster on tiny here)
+    try:  # the fused kernel: one pass over all parameters, not a Python loop (docs/choices.md)
         return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay, fused=True)
     except (RuntimeError, TypeError, ValueError):
         return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
@@ -477,10 +477,10 @@ def _same_for_any_world(batch: dict[str, Any], idx: list[int], seed: int, epoch:
                         world: int, device: str, per_sample_noise: bool) -> None:
     """Make a step independent of how its samples are split over processes: with per_sample_noise (on under
     DDP) the CVAE's noise is drawn per sample (from seed, epoch and the sample's index) instead of from each
-    process's generator, and under DDP
-    the L1 mean divides by the valid steps of the whole global batch (over the world size), so the averaged
-    gradient is the gradient of one process with the combined batch (DistributedSampler deals that batch's
-    samples out round-robin; tests/policy/test_policy_ddp.py checks the losses agree)."""
+    process's generator, and under DDP the L1 mean divides by the valid steps of the whole global batch (over
+    the world size), so the averaged gradient is the gradient of one process with the combined batch
+    (DistributedSampler deals that batch's samples out round-robin; tests/policy/test_policy_ddp.py checks the
+    losses agree)."""
     import torch
 
     latent = int(getattr(pcfg, "latent_dim", 0) or 0)

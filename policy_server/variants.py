@@ -1,27 +1,22 @@
 """The variant registry: Bi-ACT and the paper's baselines, chosen by name (DESIGN.md 8, "Variants").
 
 Every variant trains through the same loop and serves through the same server; they differ in which rows of
-the
-follower state go in, which rows of the leader state come out, and which network maps one to the other. The
-network class is named by dotted path and imported only when built, so reading a checkpoint's config or the
-CLI
-help never imports torch.
+the follower state go in, which rows of the leader state come out, and which network maps one to the other.
+The network class is named by dotted path and imported only when built, so reading a checkpoint's config or
+the CLI help never imports torch.
 
 - `biact`: follower (pos, vel, tau) + images -> leader (pos, vel, tau) x k; executed by the bilateral
   follower law.
 - `biact-noforce`: follower pos + images -> leader pos x k; executed with position control (chunk fields
   ["pos"]).
 - `act-unilateral`: ALOHA-style: follower joint positions + images -> leader joint positions x k, executed
-  with
-  position control. The network is the same as biact-noforce; what differs is the data (collected in
-  unilateral
-  mode, where the leader gets no force feedback) and the mode the arm driver runs it in, recorded here so the
-  evaluation can set it.
+  with position control. The network is the same as biact-noforce; what differs is the data (collected in
+  unilateral mode, where the leader gets no force feedback) and the mode the arm driver runs it in, recorded
+  here so the evaluation can set it.
 - `lstm`: bilateral IL with an LSTM (Sakaino et al.): follower (pos, vel, tau) + pooled image features -> the
-  next
-  leader state, one step at a time. It is served as a k-step autoregressive rollout (each predicted leader
-  state
-  is fed back as the next input), so the arm driver sees the same chunk interface as for the other variants.
+  next leader state, one step at a time. It is served as a k-step autoregressive rollout (each predicted
+  leader state is fed back as the next input), so the arm driver sees the same chunk interface as for the
+  other variants.
 """
 
 from __future__ import annotations

@@ -2,10 +2,9 @@
 
 Used by the sim camera service (services/camera) and by anything else that wants pictures of a world, e.g.
 evaluation videos. EGL is the default backend because it works headless without extra packages; OSMesa
-works too
-(MUJOCO_GL=osmesa, needs libosmesa6). Shadows and multisampling are switched off on the model before the
-renderer
-is created: with them a 640x360 frame costs 60-100 ms on CPU, without them about 5 ms (FACTS.md, MuJoCo).
+works too (MUJOCO_GL=osmesa, needs libosmesa6). Shadows and multisampling are switched off on the model
+before the renderer is created: on a CPU renderer they multiply a frame's cost many times over, which a
+100 Hz camera cannot afford.
 
 A Renderer owns a GL context, so it must be created and used from one thread.
 """
@@ -62,8 +61,7 @@ class SceneRenderer:
     """Renders named cameras of one model from qpos vectors.
 
     Only kinematics are recomputed per frame (mj_kinematics + mj_camlight), not contacts or dynamics: a
-    picture
-    needs body and camera poses, nothing else, and this keeps the render path cheap.
+    picture needs body and camera poses, nothing else, and this keeps the render path cheap.
     """
 
     def __init__(self, model: mujoco.MjModel, width: int = 640, height: int = 360) -> None:

@@ -4,24 +4,19 @@
   with common.recorded (msgpack as received, camera frames stored once as foxglove.CompressedImage, or the
   msgpack frames of older recordings); the Foxglove views are ignored.
 * DABI: the 1 kHz signals are decimated to 100 Hz at each of the 10 phase offsets, giving 10 Episode100 per
-  file.
-  Sample i of phase p is tick first + p + 10 i, so its values are exactly the 1 kHz values at that tick.
+  file. Sample i of phase p is tick first + p + 10 i, so its values are exactly the 1 kHz values at that tick.
 * Images are matched by time: for each sample, per camera, the newest frame whose capture t_ns <= the sample's
   t_ns. Samples before the first frame of every camera are dropped (nothing to show the policy yet).
-* Strict: a missing tick in a state stream, a missing camera frame sequence number, a missing requested
-  camera or
-  no state at all is a DatasetError naming the file and what is wrong. A training set with holes teaches
+* Strict: a missing tick in a state stream, a missing camera frame sequence number, a missing requested camera
+  or no state at all is a DatasetError naming the file and what is wrong. A training set with holes teaches
   holes.
-* Cache (cache_dir): the decoded 1 kHz signals and resized images of one file are saved as an .npz named by
-  a key
-  of the file's content and the load options. The content key is sha256 over (file size, first 1 MiB, last
+* Cache (cache_dir): the decoded 1 kHz signals and resized images of one file are saved as an .npz named by a
+  key of the file's content and the load options. The content key is sha256 over (file size, first 1 MiB, last
   1 MiB), and over all bytes when the file is under 64 MiB. Why not the whole file always: episodes with four
-  cameras are GBs, and hashing them would cost seconds of the load the cache exists to avoid; why not
-  mtime: a copy
-  or a checkout changes mtime without changing content. An MCAP's last MiB holds the summary (chunk index with
-  offsets, message counts, time range), so any re-recording or truncation changes the key; the only blind
-  spot is
-  a same-size edit in the middle of a large file, which nothing in biact does.
+  cameras are GBs, and hashing them would cost seconds of the load the cache exists to avoid; why not mtime: a
+  copy or a checkout changes mtime without changing content. An MCAP's last MiB holds the summary (chunk index
+  with offsets, message counts, time range), so any re-recording or truncation changes the key; the only blind
+  spot is a same-size edit in the middle of a large file, which nothing in biact does.
 """
 
 from __future__ import annotations

@@ -102,9 +102,3 @@ def check_command_arms(arms: Sequence[str], known: Sequence[str]) -> str | None:
     return "unknown_arm" if unknown else None
 
 
-def finite_or_zero(current: np.ndarray) -> bool:
-    """True when every commanded current is finite; otherwise zero them in place (and the caller estops)."""
-    if np.isfinite(current).all():
-        return True
-    current[:] = 0.0
-    return False

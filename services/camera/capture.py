@@ -1,19 +1,15 @@
 """OpenCV capture of one camera, giving JPEG bytes with a capture timestamp.
 
 On a V4L2 device the camera is asked for MJPG at the configured size and rate, and CAP_PROP_CONVERT_RGB=0
-makes
-OpenCV hand over each buffer undecoded: the JPEG the camera compressed goes out as is (no decode, no
+makes OpenCV hand over each buffer undecoded: the JPEG the camera compressed goes out as is (no decode, no
 re-encode;
 at 640x360 x 100 Hz that saves ~5 ms of CPU per frame). A video file is opened with CAP_PROP_FORMAT=-1, which
-returns the raw packets (each one JPEG for an MJPG .avi), so files exercise the same pass-through path;
-tests use
-that. A source that only yields decoded images (YUYV, a PNG sequence) is JPEG-encoded here.
+returns the raw packets (each one JPEG for an MJPG .avi), so files exercise the same pass-through path; tests
+use that. A source that only yields decoded images (YUYV, a PNG sequence) is JPEG-encoded here.
 
 The timestamp is taken on the deployment clock right after grab() returns: the moment the frame became
-available
-to the host, which is what the policy sees. (The V4L2 buffer time would be earlier by the USB transfer, but
-it is
-on CLOCK_MONOTONIC, not the deployment clock.)
+available to the host, which is what the policy sees. (The V4L2 buffer time would be earlier by the USB
+transfer, but it is on CLOCK_MONOTONIC, not the deployment clock.)
 """
 
 from __future__ import annotations

@@ -1,9 +1,8 @@
 """`biact camera --config FILE` (or `--sim`): publishes JPEG CameraFrames on biact/<rig>/camera/<name>.
 
 Real cameras: one OpenCV capture thread per [[cameras]] entry. Sim: renders the world state the sim arm driver
-publishes ([sim] section, or `--sim` with defaults). Status (frames, dropped, model mismatches) is a
-queryable on
-biact/<rig>/status/camera, presence a liveliness token. Ctrl-C / SIGTERM stop it.
+publishes ([sim] section, or `--sim` with defaults). Status (frames, dropped, model mismatches) is a queryable
+on biact/<rig>/status/camera, presence a liveliness token. Ctrl-C / SIGTERM stop it.
 """
 
 from __future__ import annotations

@@ -1,9 +1,8 @@
 """The sim camera: renders named cameras from the WorldState the sim arm driver publishes.
 
 The renderer's model must be the arm driver's model, or the pictures lie. Both are built from the same scene
-description (a callable such as sim.robots.omx.build_scene, plus the task that adds its objects) and
-compiled by
-SimWorld, whose model_hash is sha256 of the scene's MJCF; a WorldState whose `model` differs is refused and
+description (a callable such as sim.robots.omx.build_scene, plus the task that adds its objects) and compiled
+by SimWorld, whose model_hash is sha256 of the scene's MJCF; a WorldState whose `model` differs is refused and
 counted (`model_mismatch`), never rendered.
 
 The sim arm driver rebuilds its world when an episode asks for another object (EpisodeEvent start meta
@@ -12,9 +11,8 @@ which changes the hash. The camera follows: it listens to episode events and, wh
 that scene too and keeps every model it built by hash, so it switches as soon as the new world states arrive.
 
 Rendering runs at the camera rate on one thread (it owns the GL context) from the newest world state; world
-states that arrive faster are superseded, counted as `superseded`, not queued. Frame t_ns is the world's
-sim time,
-so images line up with the state blocks of the same tick.
+states that arrive faster are superseded, counted as `superseded`, not queued. Frame t_ns is the world's sim
+time, so images line up with the state blocks of the same tick.
 """
 
 from __future__ import annotations

@@ -1,8 +1,7 @@
 """`biact operator --rig R [--pedal /dev/input/eventN]`: start, stop, discard and mark episodes, change modes.
 
-Interactive: raw terminal keys (space start/stop, d discard, m mark, t teleop, h hold, e estop, q quit)
-and/or a
-foot pedal; the live episode state is printed on one line. Scripted: `--send start --task pick_place
+Interactive: raw terminal keys (space start/stop, d discard, m mark, t teleop, h hold, e estop, q quit) and/or
+a foot pedal; the live episode state is printed on one line. Scripted: `--send start --task pick_place
 --episode ep0001` publishes one event (or `--send teleop` one mode Command) and exits.
 """
 

@@ -3,13 +3,11 @@
 Crash safety (DESIGN.md §11: a kill loses at most the last second, the file stays readable):
 * The mcap Writer keeps the open chunk in memory. `maybe_flush()` closes it and writes it through every
   `flush_interval_s` (0.25 s by default) or when it reaches `chunk_size` bytes, so at most that much is
-  only in
-  memory. A closed chunk is a complete record on disk; NonSeekingReader recovers every one of them from a file
-  whose footer was never written.
+  only in memory. A closed chunk is a complete record on disk; NonSeekingReader recovers every one of them
+  from a file whose footer was never written.
 * Writes go straight to the OS (no Python buffer) through `_Sink`: after a chunk is written, a kill -9 of the
   process cannot lose it (the kernel owns it). `fsync_interval_s` additionally forces it to the device
-  (power loss);
-  off by default because an fsync on a busy disk can stall the writer thread for a long time.
+  (power loss); off by default because an fsync on a busy disk can stall the writer thread for a long time.
 * The file is `<name>.mcap.tmp` until `finish()` writes the summary and renames it to `<name>.mcap`, so a
   finished-looking name always means a complete file.
 
@@ -51,8 +49,7 @@ class _Sink:
     """Unbuffered file object for mcap.Writer: every write goes to the kernel at once, tell() is tracked here.
 
     Not an io.RawIOBase on purpose: the Writer would wrap one in a BufferedWriter, which delays writes and
-    moves
-    ENOSPC to some later flush."""
+    moves ENOSPC to some later flush."""
 
     def __init__(self, path: Path) -> None:
         self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)

@@ -1,9 +1,8 @@
 """A bounded hand-off from the Zenoh receive callback to the writer thread.
 
 Bounded by bytes and by items (camera frames are 1000x a command). `put` never blocks: blocking a Zenoh
-callback
-stalls the whole session, so a full queue drops the new message and counts it. The high-water marks tell how
-close the recorder came to dropping, which is what an operator wants to see before it happens.
+callback stalls the whole session, so a full queue drops the new message and counts it. The high-water marks
+tell how close the recorder came to dropping, which is what an operator wants to see before it happens.
 """
 
 from __future__ import annotations

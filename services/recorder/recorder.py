@@ -1,8 +1,8 @@
 """The recorder's logic, without Zenoh: raw messages in (`offer`), one MCAP file per episode out.
 
     Zenoh callback ──offer(key, bytes, recv_ns)──> BoundedQueue ──writer thread──> EpisodeFile (.mcap.tmp)
-                                                                  │                   └─ finish -> .mcap,
-                                                                  index.jsonl
+                                                                  │                   └─ finish -> .mcap
+                                                                  │                      + index.jsonl
                                                                   └─ EpisodeEvent start/stop/discard/mark
 
 The receive path only copies the payload and stamps the receive time; decoding, Foxglove views and disk I/O

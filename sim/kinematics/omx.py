@@ -1,9 +1,9 @@
 """OpenMANIPULATOR-X kinematics: base yaw j1, then a planar pitch chain j2-j3-j4 and the end effector.
 
-Link offsets and limits come from ROBOTIS' open_manipulator.urdf.xacro (shared/reference/FACTS.md). Every
-pitch joint turns about +y, so a positive angle tips the next link downward (x toward -z). At zero the arm
-stands upright with the forearm and the hand horizontal: the end effector is at (0.286, 0, 0.2045) in the base
-frame.
+Link offsets and limits come from ROBOTIS' open_manipulator.urdf.xacro (ROBOTIS' open_manipulator repository).
+Every pitch joint turns about +y, so a positive angle tips the next link downward (x toward -z). At zero the
+arm stands upright with the forearm and the hand horizontal: the end effector is at (0.286, 0, 0.2045) in the
+base frame.
 
 The IK takes a position and the hand's pitch (0 = horizontal, +pi/2 = pointing straight down) and returns the
 elbow-up solution; the pick-and-place operator asks for a pitched-down hand above the table.

@@ -1,6 +1,6 @@
 """OpenMANIPULATOR-X (ROBOTIS) as an MjSpec: leader/follower pairs on one table, torque-driven like XM430s.
 
-Kinematics and joint limits follow ROBOTIS' public `open_manipulator.urdf.xacro` (see shared FACTS.md); masses
+Kinematics and joint limits follow ROBOTIS' public `open_manipulator.urdf.xacro`; masses
 are approximate (XM430 82 g plus brackets). The model is written here with `mujoco.MjSpec`, so tasks add
 objects and cameras to `Scene.spec` before `SimWorld` compiles it.
 

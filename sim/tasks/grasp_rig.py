@@ -1,5 +1,5 @@
-"""A bare two-finger grasp rig for tuning object contact and finger pads without the arm (FACTS.md, grasp
-check).
+"""A bare two-finger grasp rig for tuning object contact and finger pads without the arm (the object
+tests use it).
 
 Two fingers on slides squeeze an object with a set force, a z slide lifts the hand, then an x slide shakes it
 sideways. Tests use it to check that every object has a force window in which it holds, and that finger travel

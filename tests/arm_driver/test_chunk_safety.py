@@ -7,9 +7,9 @@ whatever a chunk says, the follower stays within its position limits and the com
 2. The worst chunks the gate accepts, streamed for seconds each: positions just inside the accepted margin
    past a limit with velocity and torque at their bounds toward it, the same swinging from one limit to the
    other, torque or velocity alone at their bounds, and position-only chunks swinging between the limits at
-   vel_limit and jumping from one limit to the other every row. Every
-   chunk must be accepted (or the test proves nothing); the largest excursion past a limit and the
-   largest commanded current are measured from the driver's own state blocks.
+   vel_limit and jumping from one limit to the other every row. Every chunk must be accepted (or the test
+   proves nothing); the largest excursion past a limit and the largest commanded current are measured from the
+   driver's own state blocks.
 """
 
 from __future__ import annotations

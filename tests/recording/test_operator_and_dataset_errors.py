@@ -1,6 +1,5 @@
 """Operator state machine and pedal decoding; the dataset's clear errors; Foxglove encodings; recorder edge
-cases
-(discard, invalid messages, events outside an episode)."""
+cases (discard, invalid messages, events outside an episode)."""
 
 from __future__ import annotations
 
