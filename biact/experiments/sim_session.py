@@ -101,6 +101,9 @@ class SimSession:
         self.on_event: Callable[[EpisodeEvent], None] | None = None  # the driver's episode marks
         self._marks: list[EpisodeEvent] = []
         self.rig.start()
+        # What the rig published before anyone listened (the pre-reset world) is gone, as on a bus with no
+        # subscriber yet: a recording attached later must start at its episode's reset, not show the old world.
+        self.drain()
 
     @property
     def world(self) -> Any:

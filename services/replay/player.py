@@ -12,7 +12,10 @@ as late; the schedule never bursts ahead.
 Options that change the bytes (so every message is decoded and re-encoded):
 * `rig`: publish as another rig (the rig field must match the key: DESIGN.md §11), e.g. beside a live one.
 * loops after the first: t_ns, seq and ticks move on by one recording's span, so a consumer sees one
-  continuous stream rather than time and sequence numbers jumping back.
+  continuous stream rather than time and sequence numbers jumping back. The span is the state's tick span,
+  so blocks join tick to tick; a message that lands on the seam at the same time as the last one sent on its
+  key (a frame at the episode's stop instant, and the next pass's first at its start) shows that instant
+  twice and is skipped, counted as `seam`, with the key's seq numbers kept contiguous.
 
 Safety: a rig whose arm driver or cameras are alive is refused (replayed commands would move real arms, and
 two publishers on one key corrupt both streams); replay under another --rig instead.
@@ -88,6 +91,7 @@ class ReplayReport:
     late: int = 0  # messages that went out more than 5 ms after their time
     max_late_ms: float = 0.0
     loops: int = 0
+    seam: int = 0  # messages of a later pass skipped: same key and time as the previous pass's last
     seconds: float = 0.0
 
     @property
@@ -132,12 +136,15 @@ class _Restamp:
         self.tick_span = 0
         self._t: list[int] = []  # first, last t_ns of loop 0
         self._ticks: list[int] = []  # first tick, end tick of loop 0 (state blocks)
+        self._last_t: dict[str, int] = {}  # key -> t_ns of the last message sent on it (any loop)
+        self._skipped: dict[str, int] = {}  # key -> messages skipped on the seam, for contiguous seq
 
     def observe(self, key: str, msg: Any) -> None:
         """Loop 0: learn the spans."""
         lo, hi = self.first.get(key, (msg.seq, msg.seq))
         self.first[key] = (min(lo, msg.seq), max(hi, msg.seq))
         t = msg.t_ns
+        self._last_t[key] = t
         self._t = [min(self._t[0], t), max(self._t[1], t)] if self._t else [t, t]
         if isinstance(msg, JointStateBlock):
             a, b = msg.first_tick, msg.first_tick + msg.n
@@ -150,15 +157,20 @@ class _Restamp:
         elif self._t:
             self.t_span = self._t[1] - self._t[0] + 10_000_000
 
-    def apply(self, key: str, msg: Any, loop: int) -> tuple[str, bytes]:
+    def apply(self, key: str, msg: Any, loop: int) -> tuple[str, bytes] | None:
+        """The key and bytes to send, or None for a message on the seam (see the module docstring)."""
         lo, hi = self.first.get(key, (0, -1))
+        src_key = key
         if self.rig is not None:
             info = keys.parse(key)
             key = keys.TOPIC_BY_KIND[info.kind].key(self.rig, info.name)
             msg.rig = self.rig
         if loop:
-            msg.seq += loop * (hi - lo + 1)
             dt = loop * self.t_span
+            if not isinstance(msg, JointStateBlock) and msg.t_ns + dt <= self._last_t.get(src_key, -1):
+                self._skipped[src_key] = self._skipped.get(src_key, 0) + 1
+                return None
+            msg.seq += loop * (hi - lo + 1) - self._skipped.get(src_key, 0)
             msg.t_ns += dt
             if isinstance(msg, JointStateBlock):
                 msg.first_tick += loop * self.tick_span
@@ -167,6 +179,7 @@ class _Restamp:
                 msg.t0_ns += dt
             elif isinstance(msg, Clock | WorldState):
                 msg.tick += loop * self.tick_span
+        self._last_t[src_key] = msg.t_ns
         return key, encode(msg)
 
 
@@ -202,7 +215,7 @@ class EpisodePlayer:
     def _status(self) -> Status:
         r = self.report
         return Status(t_ns=time.time_ns(), service=SERVICE, rig=self.rig, state=self._status_state,
-                      counters={"published": r.total, "late": r.late, "loops": r.loops},
+                      counters={"published": r.total, "late": r.late, "loops": r.loops, "seam": r.seam},
                       stats={"max_late_ms": r.max_late_ms}, faults=[])
 
     def run(self, stop: threading.Event | None = None, on_progress: Callable[[int], None] | None = None) -> (
@@ -274,7 +287,11 @@ class EpisodePlayer:
             if loop == 0 and self.opts.loop:
                 self._restamp.observe(item.key, item.msg)
             if rewrite or item.data is None:
-                key, data = self._restamp.apply(item.key, item.msg, loop)
+                out = self._restamp.apply(item.key, item.msg, loop)
+                if out is None:
+                    self.report.seam += 1
+                    continue
+                key, data = out
             else:
                 key, data = item.key, item.data
             self._pubs[key].put_bytes(data)

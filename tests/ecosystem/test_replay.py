@@ -121,8 +121,13 @@ def test_loop_under_another_rig_keeps_every_stream_continuous(sim_episode, zenoh
     fr = [m for m, _ in frames.drain()]
     assert np.all(np.diff([m.seq for m in fr]) == 1) and np.all(np.diff([m.t_ns for m in fr]) >= 0)
     n_frames = inspect_file(sim_episode).channels["biact/omx/camera/overhead"].count
-    assert len(fr) > n_frames and fr[n_frames].data == fr[0].data  # the second pass shows the same images
-    assert fr[n_frames].t_ns > fr[n_frames - 1].t_ns  # ... later in time, not back at the start
+    # The second pass shows the same images, later in time, not back at the start. Its first frame is
+    # skipped when it would land on the same instant as the first pass's last (a frame at the stop tick).
+    skip = 1 if report.seam else 0
+    assert len(fr) > n_frames + 5 and all(
+        fr[n_frames + i].data == fr[skip + i].data for i in range(5)
+    ), report
+    assert np.all(np.diff([m.t_ns for m in fr]) > 0)  # every instant once
 
 
 def test_a_live_rig_is_refused(sim_episode, zenoh_pair):
