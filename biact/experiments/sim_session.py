@@ -102,7 +102,7 @@ class SimSession:
         self._marks: list[EpisodeEvent] = []
         self.rig.start()
         # What the rig published before anyone listened (the pre-reset world) is gone, as on a bus with no
-        # subscriber yet: a recording attached later must start at its episode's reset, not show the old world.
+        # subscriber yet: a recording attached later starts at its episode's reset, not in the old world.
         self.drain()
 
     @property
