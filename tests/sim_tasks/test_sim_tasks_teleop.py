@@ -12,6 +12,7 @@ from biact.cli import main as biact_main
 from biact.experiments.teleop import EpisodeResult, plot_hardness
 from common.messages import JointStateBlock, decode, encode
 from sim.objects import HARDNESS_CLASSES, get_object
+from sim.robots import omx
 from sim.tasks.metrics import rfob_error, steady_grasp_torque, true_grasp_torque
 
 
@@ -34,14 +35,34 @@ def test_rfob_matches_true_contact_torque_during_grasps(grasp_episodes) -> None:
     assert len(within) >= 3, errors
 
 
+def test_rfob_under_realistic_sensing_stays_a_force_signal(grasp_episodes_xm430) -> None:  # noqa: ANN001
+    """With the XM430's current noise and lag and a plant whose K_t (±10 %) and friction (±30 %) are not the
+    controller's, the RFOB is worse but still a force signal: the typical grasp within 10 % RMS of the true
+    peak, none past 20 %; the steady squeeze biased by a few % typically, never by more than 35 % (the
+    softest grasp, where static friction carries a large share of a small torque); and the operator still
+    squeezes harder objects harder. docs/physics.md §2 has `biact bench rfob`'s table of each departure."""
+    errors, bias, tau = {}, {}, {}
+    for obj, (ep, stages) in grasp_episodes_xm430.items():
+        assert stages["pick"], obj
+        rms, peak = rfob_error(ep)
+        errors[obj] = rms / peak
+        tau[obj] = steady_grasp_torque(ep)
+        bias[obj] = tau[obj] / true_grasp_torque(ep) - 1.0
+    assert float(np.median(list(errors.values()))) <= 0.10 and max(errors.values()) <= 0.20, errors
+    typical_bias = float(np.median(np.abs(list(bias.values()))))
+    assert typical_bias <= 0.10 and max(map(abs, bias.values())) <= 0.35, bias
+    assert tau["softball"] < tau["canele"] < tau["foam_ball"], tau
+
+
 def test_steady_grasp_torque_rises_with_hardness(grasp_episodes, tmp_path: Path) -> None:  # noqa: ANN001
     """The paper's Fig. "Effect of Hardness": harder objects end up squeezed harder by the same operator."""
     by_class: dict[str, list[float]] = {}
     for obj, (ep, _) in grasp_episodes.items():
         tau = steady_grasp_torque(ep)
         assert np.isfinite(tau) and tau > 0.03, obj
-        # the RFOB tells the truth
-        assert tau == pytest.approx(true_grasp_torque(ep), rel=0.15, abs=0.01), obj
+        # The RFOB tells the truth, but for what the gripper's static friction holds: up to its Coulomb
+        # torque of the squeeze can stand without any current, and no observer sees it.
+        assert tau == pytest.approx(true_grasp_torque(ep), rel=0.15, abs=omx.FRICTIONLOSS), obj
         by_class.setdefault(get_object(obj).hardness, []).append(tau)
     med = {c: float(np.median(v)) for c, v in by_class.items()}
     order = [c for c in HARDNESS_CLASSES if c in med]
