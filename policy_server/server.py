@@ -54,6 +54,7 @@ class ServeConfig:
     max_rate_hz: float = 0.0
     max_frame_age_ms: float = 250.0
     threads: int = 0  # torch CPU threads; 0: torch's default, but 1 on a machine with <= 2 cores
+    decoders: int = -1  # frame decoder threads; -1: one per camera stream, up to the cores; 0: the loop's
     stall_ms: float = 20.0  # a rig clock stopped this long with its observation unanswered: answer it
     # PM QoS wake-latency hold (common/realtime.hold_wake_latency): an idle CPU that polls instead of
     # halting answers the next observation without a cold wake-up. -1 (None here): leave the kernel's default.
@@ -95,22 +96,24 @@ def _device(name: str) -> str:
 
 def serve(cfg: ServeConfig, stop: threading.Event, ready: threading.Event | None = None) -> None:
     """Run the server until stop is set. Loads and warms the model BEFORE declaring liveliness."""
+    import os
+
     from policy_server.runner import PolicyRunner
     from policy_server.serving import PolicyServer
 
     device = _device(cfg.device)
+    held = False
     if cfg.wake_latency_us is not None:
         from common.realtime import hold_wake_latency
 
-        if hold_wake_latency(cfg.wake_latency_us):
+        held = bool(hold_wake_latency(cfg.wake_latency_us))
+        if held:
             log.info("holding the CPU wake-up latency at %d µs (PM QoS) while serving", cfg.wake_latency_us)
     if cfg.threads > 0:
         import torch
 
         torch.set_num_threads(cfg.threads)
     elif device == "cpu":
-        import os
-
         import torch
 
         if (os.cpu_count() or 1) <= 2 and "OMP_NUM_THREADS" not in os.environ and torch.get_num_threads() > 1:
@@ -133,7 +136,18 @@ def serve(cfg: ServeConfig, stop: threading.Event, ready: threading.Event | None
             max_rate_hz=cfg.max_rate_hz,
             max_frame_age_ms=cfg.max_frame_age_ms,
             stall_ms=cfg.stall_ms,
+            decoders=None if cfg.decoders < 0 else cfg.decoders,
         )
+        import torch
+
+        server.settings.update({
+            "torch_threads": float(torch.get_num_threads()),
+            # -1: the kernel's own idle states (no hold asked for, or the hold refused)
+            "wake_latency_us": float(cfg.wake_latency_us) if held and cfg.wake_latency_us is not None
+            else -1.0,
+            "nice": float(os.getpriority(os.PRIO_PROCESS, 0)),
+            "cpu_count": float(os.cpu_count() or 1),
+        })
         notifier = Notifier()
         heartbeat = Heartbeat(notifier, lambda: not stop.is_set())  # the process and its loop are alive
         try:
@@ -167,6 +181,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="torch CPU threads (default torch's; 1 is often faster on a busy 2-core machine)",
     )
     p.add_argument(
+        "--decoders",
+        type=int,
+        help="frame decoder threads (default -1: one per camera stream up to the core count; 0: decode on "
+        "the inference loop's thread when an observation is assembled)",
+    )
+    p.add_argument(
         "--wake-latency-us",
         type=int,
         help="hold the CPUs' wake-up latency at this many µs while serving (PM QoS; default 0 where "
@@ -192,6 +212,7 @@ POLICY_KEYS = (
     "max_frame_age_ms",
     "stall_ms",
     "threads",
+    "decoders",
 )
 
 
@@ -248,6 +269,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
             ("threshold", args.threshold),
             ("max_rate_hz", args.max_rate_hz),
             ("threads", args.threads),
+            ("decoders", args.decoders),
             ("wake_latency_us", args.wake_latency_us),  # -1 becomes None in ServeConfig
         )
         if v is not None

@@ -123,6 +123,7 @@ class RigState:
     infer_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # predict incl. preprocessing
     model_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # the network's forward alone
     e2e_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # state arrival -> chunk published
+    wait_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # state arrival -> forward starts
 
     def reject(self, reason: str) -> None:
         self.counters["obs_rejected"] += 1
@@ -149,7 +150,10 @@ class PolicyServer:
         max_rate_hz: float = 0.0,
         max_frame_age_ms: float = 250.0,
         stall_ms: float = 20.0,
+        decoders: int | None = None,
     ) -> None:
+        """decoders: frame decoder threads (None: one per camera stream, up to the core count; 0: frames are
+        decoded on the loop thread when an observation is assembled)."""
         self.runner, self.cfg, self.session = runner, runner.cfg, session
         self.schedule = schedule or ChunkSchedule()
         self.max_rate_hz = max_rate_hz
@@ -160,6 +164,9 @@ class PolicyServer:
             for r in rigs
         }
         self._wake = threading.Event()
+        # How this process is set up to serve (threads, wake-up latency, priority), stated in the status so a
+        # figure can be read with the settings that produced it; serve() adds what it decided.
+        self.settings: dict[str, float] = {}
         self._entities: list[Any] = []
         self._pubs: dict[tuple[str, str], TypedPublisher] = {}
         self.state = "warming"
@@ -188,14 +195,16 @@ class PolicyServer:
         self._tokens: list[Any] = []
         # One decoder per camera stream, up to the core count: the cameras of one observation arrive
         # together, and OpenCV decodes without the GIL, so they decode side by side instead of in a queue
-        # and the forward starts sooner (docs/choices.md).
-        n_dec = max(1, min(len(self.rigs) * len(self.cfg.cameras), os.cpu_count() or 1))
+        # and the forward starts sooner (docs/choices.md). bench e2e --compare measures the alternatives.
+        n_dec = (max(1, min(len(self.rigs) * len(self.cfg.cameras), os.cpu_count() or 1)) if decoders is None
+                 else max(0, decoders))
         self._decoders = [
             threading.Thread(target=self._decode_loop, name=f"policy-frame-decoder-{i}", daemon=True)
             for i in range(n_dec)
         ]
         for t in self._decoders:
             t.start()
+        self.settings["decoder_threads"] = float(n_dec)
 
     # --- Zenoh callbacks: check cheaply and store; never infer or publish here ---
     def _state_cb(self, rs: RigState, arm: str):
@@ -224,9 +233,10 @@ class PolicyServer:
             rs.counters["frames"] += 1
             with rs.lock:
                 rs.window.add_frame(cam, msg)
-            with self._decode_cond:
-                self._decode_pending[(rs.rig, cam)] = None
-                self._decode_cond.notify_all()
+            if self._decoders:  # else decoded on the loop thread, when an observation needs it
+                with self._decode_cond:
+                    self._decode_pending[(rs.rig, cam)] = None
+                    self._decode_cond.notify_all()
             if rs.lockstep:
                 self._wake.set()  # a paused world's frame may be what a due observation waits for
 
@@ -244,6 +254,7 @@ class PolicyServer:
                 "lockstep": float(rs.lockstep), "chunk_size": float(self.cfg.chunk_size),
             }
             stats[f"engine:{self.runner.engine.mode}"] = 1.0  # which inference engine runs (inference.py)
+            stats.update({f"setting:{k}": v for k, v in self.settings.items()})
             if rs.infer_ms:
                 stats["infer_ms_last"] = float(rs.infer_ms[-1])
                 stats["infer_ms_median"] = float(np.median(rs.infer_ms))
@@ -251,6 +262,8 @@ class PolicyServer:
                 stats["model_ms_median"] = float(np.median(rs.model_ms))
             if rs.e2e_ms:
                 stats["state_to_chunk_ms_median"] = float(np.median(rs.e2e_ms))
+            if rs.wait_ms:
+                stats["state_to_forward_ms_median"] = float(np.median(rs.wait_ms))
             now = rs.now_ns()
             last = rs.last_planned
             if last is not None and now is not None:
@@ -349,6 +362,8 @@ class PolicyServer:
 
     def _decoded(self, rs: RigState, cam: str, f: CameraFrame) -> np.ndarray | None:
         """The image of frame f: from the decoder thread (normally done or nearly done with it) or here."""
+        if not self._decoders:
+            return self._decode_into(rs, cam, f)
         with self._decode_cond:
             ready = self._decode_cond.wait_for(
                 lambda: rs.decoded.get(cam, (None, None))[0] == f.t_ns, timeout=0.02
@@ -403,6 +418,7 @@ class PolicyServer:
             rs.infer_ms.append(infer_ms)
             rs.model_ms.append(ch.infer_s * 1e3)
             rs.e2e_ms.append((time.perf_counter() - arrival) * 1e3)
+            rs.wait_ms.append((t - arrival) * 1e3)
             rs.last_obs_t, rs.last_infer_wall = obs.t_ns, t
             if published:
                 rs.last_planned = PlannedChunk(ch.obs_t_ns, ch.t0_ns, self.cfg.chunk_size, ch.dt_ns)

@@ -172,16 +172,25 @@ def test_server_answers_observation_and_rejects_mismatch(server, tiny_ckpt, epis
     assert st.counters["inferences"] >= 1 and st.state in ("ready", "serving")
     # the status names the inference engine that runs (the fastest installed one on this CPU)
     assert [k for k in st.stats if k.startswith("engine:")] == [f"engine:{runner.engine.mode}"], st.stats
+    # ... and how it is set up to serve: the threads, the wake-up latency hold and the priority it runs at
+    for setting in ("torch_threads", "decoder_threads", "wake_latency_us", "nice"):
+        assert f"setting:{setting}" in st.stats, st.stats
+    assert st.stats["setting:torch_threads"] >= 1 and st.stats["setting:decoder_threads"] >= 1
+    assert st.stats["state_to_forward_ms_median"] <= st.stats["state_to_chunk_ms_median"]
     chunks.undeclare()
 
 
-def test_one_server_batches_two_rigs(tiny_ckpt, episodes, zenoh_pair, wait_for):
-    """Two rigs whose requests coincide are answered by ONE forward (step() publishes both chunks)."""
+@pytest.mark.parametrize("decoders", [None, 0])
+def test_one_server_batches_two_rigs(tiny_ckpt, episodes, zenoh_pair, wait_for, decoders):
+    """Two rigs whose requests coincide are answered by ONE forward (step() publishes both chunks), with
+    frames decoded on decoder threads (the default) or on the loop thread (decoders=0)."""
     from policy_server.serving import PolicyServer
 
     srv_session, rig_session = zenoh_pair
     runner = PolicyRunner(tiny_ckpt, warmup_batches=(1, 2))
-    server = PolicyServer(runner, srv_session, ["ra", "rb"])
+    server = PolicyServer(runner, srv_session, ["ra", "rb"], decoders=decoders)
+    # one decoder per camera stream (2 rigs x 2 cameras), up to the core count
+    assert len(server._decoders) == (0 if decoders == 0 else min(4, os.cpu_count() or 1))
     server.start()
     ep = episodes[2]
     f = ep.follower[5].astype(np.float64)
