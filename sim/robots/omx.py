@@ -47,6 +47,13 @@ ARMATURE = 0.009
 FRICTIONLOSS = 0.03
 DAMPING = 0.02
 GRIPPER_ARMATURE = 0.004  # the gripper motor carries no arm load; a lighter reflected inertia is plausible
+# The gripper's range ends at the rack's mechanical stops, which do not give. MuJoCo's default joint limit is
+# a spring (a 20 ms time constant): a contact that pushes a finger open harder than the gripper's current cap
+# can resist (the arm folded onto its own base drives a finger into it) sank it far enough past the limit to
+# read past pos_max, which no controller can prevent. So a hard stop: the shortest time constant MuJoCo keeps
+# stable (two steps at the 1 ms step; its refsafe raises it at coarser steps) and an impedance near 1.
+GRIPPER_STOP_SOLREF = (0.002, 1.0)
+GRIPPER_STOP_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
 
 
 @dataclass
@@ -166,6 +173,8 @@ def add_gripper(spec: mujoco.MjSpec, wrist: mujoco.MjsBody, n, finger_x: float) 
         j = fb.add_joint(name=jn, type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, sign, 0])
         j.range = list(LIMITS["gripper"])
         j.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+        j.solref_limit = list(GRIPPER_STOP_SOLREF)
+        j.solimp_limit = list(GRIPPER_STOP_SOLIMP)
         j.damping = [0.5, 0, 0]
         # the motor's reflected inertia, half on each finger: the coupled pair moves the same, and each
         # finger's contacts see a finger of realistic mass (MuJoCo's contact softness uses the diagonal)
