@@ -84,7 +84,13 @@ def link(session) -> Link:  # noqa: ANN001
     while time.monotonic() < end and lk.latest().mode != "hold":  # autonomous holds until a chunk covers now
         time.sleep(0.02)
     assert lk.latest().mode == "hold"
-    time.sleep(2.0)  # the arm sagged while the driver started idle (no current): let the hold settle it
+    # The arm sagged while the driver started idle (no current): let the hold settle it for 2 s of sim time
+    # (a loaded machine slows the world, so wall time would cut the settling short).
+    held = lk.latest().t_ns
+    end = time.monotonic() + 40
+    while time.monotonic() < end and lk.latest().t_ns - held < 2_000_000_000:
+        time.sleep(0.05)
+    assert lk.latest().t_ns - held >= 2_000_000_000, "the world did not run 2 s in 40 s"
     return lk
 
 
