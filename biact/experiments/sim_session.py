@@ -37,11 +37,14 @@ _PHYSICS = "physics."  # and its grasp record (sim_backend: grip force, slip, da
 
 def sim_rig_config(robot: str = "omx", task: str = "pick_place", arm: str = "main", *, rig: str = "sim",
                    pace: str = "lockstep", operator: str = "scripted", chunks: ChunkConfig | None = None,
-                   world_rate_hz: float = 100.0) -> RigConfig:
-    """A one-pair sim rig like deploy/sim.toml's, for in-process runs."""
+                   world_rate_hz: float = 100.0, arms: tuple[str, ...] | None = None) -> RigConfig:
+    """A sim rig like deploy/sim.toml's, for in-process runs: one pair named `arm`, or the pairs `arms`
+    (default for ALPHA-alpha: "left" and "right", the two pairs of its bimanual rig)."""
+    if arms is None:
+        arms = ("left", "right") if robot == "alpha" else (arm,)
     return RigConfig(name=rig, host="", robot=robot, backend="sim", task=task, pace=pace, operator=operator,
-                     world_rate_hz=world_rate_hz, chunks=chunks or ChunkConfig(), arms=(ArmConfig(arm),),
-                     source="<in-process>")
+                     world_rate_hz=world_rate_hz, chunks=chunks or ChunkConfig(),
+                     arms=tuple(ArmConfig(a) for a in arms), source="<in-process>")
 
 
 @dataclass

@@ -80,7 +80,7 @@ class SimBackend:
             raise ConfigError(self.rig.source or "<rig config>", field, exc.problem, exc.allowed) from None
         self.world, self.task = self.setup.world, self.setup.task
         if self.task is not None:
-            self.object_name = self.task.obj.name
+            self.object_name = self.task.object_name
         self.operator = None
 
     def buses(self, arm: str) -> tuple[MotorBus, MotorBus]:
@@ -139,6 +139,9 @@ class SimBackend:
     def _drive_leader(self, driver: ArmDriver) -> None:
         if self.operator is None or self.episode is None:
             return
+        if hasattr(self.operator, "step_pairs"):
+            self._drive_leaders(driver)
+            return
         p = driver.by_name[self.setup.pair]
         lname = f"{p.name}_leader"
         if p.mode != "teleop" or p.estopped:
@@ -148,6 +151,24 @@ class SimBackend:
         le = p.controller.leader
         self.world.set_hand_torque(lname, self.operator.step(le.pos, le.vel, le.tau, t))
         if not self._operator_done and self.operator.done(t):
+            self._operator_done = True
+            self._mark(driver, {"operator_done": 1, "tick": driver.tick})
+
+    def _drive_leaders(self, driver: ArmDriver) -> None:
+        """A two-handed operator (sim.operators.bimanual): one call for all its leaders, since its hands wait
+        for each other. A pair out of teleop (or estopped) lets go with both hands: the person stops."""
+        op = self.operator
+        pairs = [driver.by_name[n] for n in op.pairs]
+        if any(p.mode != "teleop" or p.estopped for p in pairs):
+            for p in pairs:
+                self.world.set_hand_torque(f"{p.name}_leader", np.zeros(len(p.joints)))
+            return
+        t = (driver.tick - self.episode_start_tick) * 1e-3
+        states = {p.name: (p.controller.leader.pos, p.controller.leader.vel, p.controller.leader.tau)
+                  for p in pairs}
+        for name, tau in op.step_pairs(states, t).items():
+            self.world.set_hand_torque(f"{name}_leader", tau)
+        if not self._operator_done and op.done(t):
             self._operator_done = True
             self._mark(driver, {"operator_done": 1, "tick": driver.tick})
 

@@ -35,9 +35,15 @@ class SimWorldSetup:
     scene: Any  # sim.robots.omx.Scene
     world: Any  # sim.world.SimWorld
     task: Any  # sim.tasks.Task or None
-    operator: PickPlaceOperator | None
-    home_q: np.ndarray | None
-    kinematics: OmxKinematics | None
+    operator: Any  # PickPlaceOperator, sim.operators.bimanual.BimanualOperator or None
+    home_q: Any  # np.ndarray (one pair), {pair: np.ndarray} (a bimanual task) or None
+    kinematics: Any  # OmxKinematics, {pair: AlphaKinematics} or None
+
+    def home_of(self, pair: str) -> np.ndarray | None:
+        """The home pose of `pair` (None where the task defines none)."""
+        if isinstance(self.home_q, dict):
+            return self.home_q.get(pair)
+        return self.home_q if pair == self.pair else None
 
     @property
     def pair(self) -> str:
@@ -74,7 +80,10 @@ def make_sim_world(robot: str = "omx", pairs: tuple[str, ...] = ("arm",), task_n
         scene = scenes.build_scene(tuple(pairs))
     task = None
     if task_name:
-        kw: dict[str, Any] = {"pair": pairs[0]}
+        from sim.tasks import TASKS
+
+        bimanual = task_name in TASKS and TASKS[task_name][2] == "alpha"
+        kw: dict[str, Any] = {"pairs": tuple(pairs)} if bimanual else {"pair": pairs[0]}
         if object_name:
             kw["object_name"] = object_name
         task = make_task(task_name, **kw)
@@ -91,6 +100,17 @@ def make_sim_world(robot: str = "omx", pairs: tuple[str, ...] = ("arm",), task_n
         home = omx_home(kin)
         if operator:
             op = PickPlaceOperator(task.obj, kin, params or OperatorParams())
+    if task is not None and robot == "alpha" and hasattr(task, "observe"):
+        # both pairs start every episode at the same home pose, scripted or autonomous
+        from sim.kinematics.alpha import AlphaKinematics
+        from sim.operators.bimanual import BimanualOperator
+        from sim.operators.bimanual_scripts import home_q
+
+        kins = {p: AlphaKinematics(tuple(float(v) for v in scene.follower_base[p])) for p in pairs}
+        home = {p: home_q(k) for p, k in kins.items()}
+        kin = kins
+        if operator:
+            op = BimanualOperator(tuple(pairs), kins, params)
     if task is not None:
         task.reset(world, world_seed)
     return SimWorldSetup(robot=robot, pairs=tuple(pairs), scene=scene, world=world, task=task, operator=op,
@@ -102,7 +122,7 @@ class EpisodeSetup:
     """What reset_episode() decided: the seed, where the object started, the operator's plan length."""
 
     seed: int
-    object_start: np.ndarray | None
+    object_start: np.ndarray | None  # None for the bimanual tasks (their start is in task.start)
     planned_s: float
 
 
@@ -111,13 +131,22 @@ def reset_episode(s: SimWorldSetup, seed: int) -> EpisodeSetup:
     object at the seed's pose, and the operator's plan made from what it sees."""
     world, task, op = s.world, s.task, s.operator
     world.reset(seed=seed)
-    if s.home_q is not None:
-        for role in ("leader", "follower"):
-            world.set_joint_positions(f"{s.pair}_{role}", s.home_q)
+    for pair in s.pairs:
+        home = s.home_of(pair)
+        if home is not None:
+            for role in ("leader", "follower"):
+                world.set_joint_positions(f"{pair}_{role}", home)
     if task is None:
         return EpisodeSetup(seed=seed, object_start=None, planned_s=0.0)
     task.reset(world, seed)
     planned = 0.0
+    if op is not None and hasattr(op, "step_pairs"):
+        from sim.operators.bimanual_scripts import SCRIPTS
+
+        rng = np.random.default_rng(seed + 7919)
+        op.plan(SCRIPTS[task.name](task.observe(world), rng),
+                {p: world.joint_positions(f"{p}_leader") for p in op.pairs}, rng)
+        return EpisodeSetup(seed=seed, object_start=None, planned_s=op.duration)
     if op is not None:
         rng = np.random.default_rng(seed + 7919)
         op.plan(task.object_position(world), task.object_yaw(world), task.place_center,

@@ -8,9 +8,15 @@ gripper, XM430s, about 0.4 m reach) with a ViperX-like layout, and are approxima
 At zero the upper arm stands vertical and the forearm points forward (+x), like the OMX.
 
 Names follow sim.robots.omx: arms `<pair>_<role>` (pairs "left" and "right" by default), joints `<arm>_j1..j6`
-and `<arm>_gripper`, actuators `<arm>_motor_<joint>` / `<arm>_hand_<joint>`, site `<arm>_ee`. Cameras:
-`overhead`, `front`, `left_gripper`, `right_gripper` (the paper's rig has four). Gravity is not a pitch chain
-here (roll joints turn the pitch axes), so its config uses compensation = "model".
+and `<arm>_gripper`, actuators `<arm>_motor_<joint>` / `<arm>_hand_<joint>`, sites `<arm>_ee` and
+`<arm>_grip_center`. Cameras, as the paper's four: `overhead`, `side` (from the front-left, looking across the
+table), `left_gripper`, `right_gripper` (on each follower's wrist). Gravity is not a pitch chain here (roll
+joints turn the pitch axes), so its config uses compensation = "model".
+
+Layout: the two followers stand 0.4 m apart (y = +-0.2, "left" at +y) facing +x over one table, so the
+middle of the table in front of them (x 0.2-0.3 m, y 0) is inside both arms' reach with the hand pitched
+down: a handover, a cup set down between the arms, the cap turned with the hand pointing straight down. The
+leaders stand 0.8 m behind, out of the workspace. sim.kinematics.alpha has the closed-form IK of this arm.
 """
 
 from __future__ import annotations
@@ -89,7 +95,7 @@ def add_arm(scene: Scene, pair: str, role: str, base_pos: tuple[float, float, fl
 
 
 def build_scene(pairs: tuple[str, ...] = ("left", "right"), *, timestep: float = 0.001,
-                follower_spacing: float = 0.5, leader_offset: float = -0.8) -> Scene:
+                follower_spacing: float = 0.4, leader_offset: float = -0.8) -> Scene:
     """Two followers side by side at y = +-follower_spacing/2 facing +x over a shared table; each leader
     stands `leader_offset` behind its follower (out of the workspace)."""
     spec = mujoco.MjSpec()
@@ -98,6 +104,8 @@ def build_scene(pairs: tuple[str, ...] = ("left", "right"), *, timestep: float =
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = 10.0
+    # as sim.robots.omx: without the noslip pass a held object creeps along the fingers (a solver artifact)
+    spec.option.noslip_iterations = 5
     spec.compiler.autolimits = True
     spec.compiler.degree = False
     spec.visual.quality.shadowsize = 0
@@ -125,7 +133,7 @@ def build_scene(pairs: tuple[str, ...] = ("left", "right"), *, timestep: float =
             name=f"{pair}_gripper", pos=[0.0, 0, 0.05], quat=look_quat((1, 0, -0.4), (0, 0, 1)), fovy=75)
     spec.worldbody.add_camera(name="overhead", pos=[0.25, 0, 0.9], quat=look_quat((0, 0, -1), (1, 0, 0)),
                               fovy=60)
-    spec.worldbody.add_camera(name="front", pos=[0.85, 0, 0.45], quat=look_quat((-1, 0, -0.5), (0, 0, 1)),
+    spec.worldbody.add_camera(name="side", pos=[0.75, 0.45, 0.45], quat=look_quat((-0.5, -0.45, -0.4), (0, 0, 1)),
                               fovy=60)
     return scene
 

@@ -30,7 +30,11 @@ class Task(Protocol):
 # name -> (module, class, robot)
 TASKS: dict[str, tuple[str, str, str]] = {
     "pick_place": ("sim.tasks.pick_place", "PickPlaceTask", "omx"),
+    "put_cup_ball": ("sim.tasks.put_cup_ball", "PutCupBallTask", "alpha"),
+    "egg_handling": ("sim.tasks.egg_handling", "EggHandlingTask", "alpha"),
+    "open_cap": ("sim.tasks.open_cap", "OpenCapTask", "alpha"),
 }
+BIMANUAL_TASKS = tuple(n for n, (_m, _c, robot) in TASKS.items() if robot == "alpha")
 
 
 def make_task(name: str, **kwargs: Any) -> Task:

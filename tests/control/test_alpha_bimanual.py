@@ -16,7 +16,7 @@ def test_alpha_bimanual_teleop_tracks_on_both_pairs(rig):
     world = r.sim.world
     assert set(world.arms) == {"left_leader", "left_follower", "right_leader", "right_follower"}
     cams = {mujoco.mj_id2name(world.model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(world.model.ncam)}
-    assert cams == {"overhead", "front", "left_gripper", "right_gripper"}
+    assert cams == {"overhead", "side", "left_gripper", "right_gripper"}
     home = np.array([0.0, -0.2, 0.3, 0.0, 0.5, 0.0, 0.2])
     for arm in world.arms:
         world.set_joint_positions(arm, home)
