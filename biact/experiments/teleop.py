@@ -32,8 +32,11 @@ FINGER_N_PER_NM = 1.0 / (2 * 0.02)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--robot", default="omx", choices=["omx"], help="robot model (default omx)")
-    parser.add_argument("--task", default="pick_place", help="task name (default pick_place)")
+    parser.add_argument("--robot", default="omx", choices=["omx", "alpha"],
+                        help="robot model (default omx; alpha: the bimanual ALPHA-alpha rig, both pairs)")
+    parser.add_argument("--task", default=None,
+                        help="task name (default pick_place on omx; on alpha one of put_cup_ball, egg_handling, "
+                             "open_cap, or all)")
     parser.add_argument("--object", default="foam_ball", metavar="NAME",
                         help="object name, a comma-separated list, or 'all' (the nine paper objects)")
     parser.add_argument("--episodes", type=int, default=1, metavar="N",
@@ -42,8 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seed of the first episode; episode i uses seed+i")
     parser.add_argument("--config", default=None,
                         help="robot controller TOML (default: the robot's own, common/robots/<robot>.toml)")
-    parser.add_argument("--max-s", type=float, default=14.0,
-                        help="sim seconds before an episode is cut off")
+    parser.add_argument("--max-s", type=float, default=None,
+                        help="sim seconds before an episode is cut off (default 14 on omx, 25 on alpha)")
+    parser.add_argument("--json", type=Path, metavar="PATH", help="alpha: write every episode's result as JSON")
     out = parser.add_mutually_exclusive_group()
     out.add_argument("--video", type=Path, metavar="PATH",
                      help="write an mp4 of every episode (MuJoCo offscreen render)")
@@ -271,6 +275,16 @@ def run(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise ConfigError("--episodes", "episodes", f"must be >= 1, got {args.episodes}")
+    if args.robot == "alpha":
+        from biact.experiments import teleop_bimanual
+
+        if args.video or args.keyframes or args.plot_hardness:
+            raise ConfigError("--robot", "robot", "--video/--keyframes/--plot-hardness are for omx so far")
+        args.task = args.task or "put_cup_ball"
+        args.max_s = args.max_s or 25.0
+        return teleop_bimanual.run(args)
+    args.task = args.task or "pick_place"
+    args.max_s = args.max_s or 14.0
     objects = _objects(args.object)
     from sim.tasks import TASKS
 

@@ -36,6 +36,7 @@ GRIPPER_M_PER_RAD = 0.02  # sim.robots.omx: slide metres per motor radian
 PAD_INNER_AT_ZERO = 0.016  # m from the centre line to a pad at slide 0 (sim.robots.omx.add_gripper)
 GRIP_OPEN_MAX = 0.85  # motor rad: inside the controller's soft wall at 0.95 - margin
 GRIP_CLOSED_MIN = -0.5
+IK_PERIOD = 0.005  # s between IK solutions of a hand's path
 
 
 def grip_for_width(width: float) -> float:
@@ -83,6 +84,7 @@ class Move:
     width: float = 0.0  # m between the pads for "open"/"release"
     limit: float | None = None  # N*m: the most a "hold" lets itself feel
     threshold: float | None = None  # N*m: this grasp's "I have it" (default: HandParams)
+    speed: float = 1.0  # of the hand's closing speed: a careful hand closes slower on something fragile
     arc: float = 0.0  # m the path bows upward halfway (people do not move in straight lines)
 
 
@@ -109,6 +111,11 @@ class _Hand:
     grasp_tau: float = 0.0
     q_last: np.ndarray = field(default_factory=lambda: np.zeros(6))
     peak_felt: float = 0.0
+    # the joint target on a 5 ms grid (IK at both ends, linear in between): smooth, a fifth of the cost
+    ik_key: tuple[int, float] = (-1, 0.0)
+    ik_q0: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    ik_q1: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    q_now: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
 
 class BimanualOperator:
@@ -202,8 +209,6 @@ class BimanualOperator:
                     self.finished_at = t
         k = min(self.step_index, len(self.steps) - 1)
         step = self.steps[k] if self.steps else None
-        s = 1.0 if step is None or self.step_index >= len(self.steps) else (
-            (t - self.step_t0) / max(step.duration, 1e-9))
         a = 1e-3 / (p.feel_tau + 1e-3)
         out = {}
         for pair, h in self.hands.items():
@@ -212,7 +217,7 @@ class BimanualOperator:
             felt = float(tau_l[GRIPPER]) if tau_l is not None else 0.0
             h.felt_lp += a * (felt - h.felt_lp)
             h.peak_felt = max(h.peak_felt, h.felt_lp)
-            q_des = self._joint_target(h, mv, s)
+            q_des = self._joint_target(h, mv, t, step.duration if step is not None else 0.0)
             g = self._gripper(h, mv, t, float(pos[GRIPPER]))
             tau = self._tau[pair]
             for j in range(6):
@@ -221,7 +226,30 @@ class BimanualOperator:
             out[pair] = tau
         return out
 
-    def _joint_target(self, h: _Hand, mv: Move, s: float) -> np.ndarray:
+    def _joint_target(self, h: _Hand, mv: Move, t: float, duration: float) -> np.ndarray:
+        """The hand's joint target at t: the step's path solved by IK every IK_PERIOD, linear in between."""
+        k = int((t - self.step_t0) / IK_PERIOD + 1e-9)
+        key = (self.step_index, self.step_t0 + k * IK_PERIOD)
+        if key != h.ik_key:
+            t0 = key[1]
+            if h.ik_key == (self.step_index, t0 - IK_PERIOD):
+                h.ik_q0[:] = h.ik_q1
+            else:
+                h.ik_q0[:] = self._solve(h, mv, self._progress(t0, duration))
+            h.ik_q1[:] = self._solve(h, mv, self._progress(t0 + IK_PERIOD, duration))
+            h.ik_key = key
+        a = (t - key[1]) / IK_PERIOD
+        np.subtract(h.ik_q1, h.ik_q0, out=h.q_now)
+        h.q_now *= a
+        h.q_now += h.ik_q0
+        return h.q_now
+
+    def _progress(self, t: float, duration: float) -> float:
+        if self.step_index >= len(self.steps):
+            return 1.0
+        return min(1.0, (t - self.step_t0) / max(duration, 1e-9))
+
+    def _solve(self, h: _Hand, mv: Move, s: float) -> np.ndarray:
         m = min_jerk(s)
         p = h.pose.p + (h.target.p - h.pose.p) * m
         if mv.arc:
@@ -232,7 +260,7 @@ class BimanualOperator:
         q = h.kin.ik(p, pitch, roll)
         if q is not None:  # an unreachable point keeps the last good target
             h.q_last = q
-        return h.q_last
+        return h.q_last.copy()
 
     def _gripper(self, h: _Hand, mv: Move, t: float, g_now: float) -> float:
         p, dt = self.params, 1e-3
@@ -255,7 +283,7 @@ class BimanualOperator:
                 h.phase, h.grasp_tau = "closed", felt
             else:
                 ramp = min(1.0, since / 0.1)
-                h.g_target = max(h.g_target - ramp * self.close_speed * dt, GRIP_CLOSED_MIN)
+                h.g_target = max(h.g_target - ramp * mv.speed * self.close_speed * dt, GRIP_CLOSED_MIN)
         elif mv.grip == "hold" and mv.limit is not None and felt > mv.limit:
             h.g_target += p.ease_rate * dt
         return h.g_target

@@ -71,12 +71,13 @@ CAP = ObjectSpec(
 def seat_height(a: float, c: float, ring_radius: float, ball_radius: float, ball_z: float) -> float:
     """Height of the centre of an upright ellipsoid (semi-axes a, a, c) resting on a ring of spheres
     (radius ball_radius, centres on a circle of ring_radius at height ball_z)."""
-    th = np.linspace(-math.pi / 2, 0.0, 4000)
+    th = np.linspace(-math.pi, math.pi, 8000)
     xs, zs = a * np.cos(th), c * np.sin(th)
     lo, hi = ball_z - c, ball_z + c + ball_radius
     for _ in range(60):
         h = 0.5 * (lo + hi)
-        gap = np.min(np.hypot(xs - ring_radius, zs + h - ball_z)) - ball_radius
+        inside = (ring_radius / a) ** 2 + ((ball_z - h) / c) ** 2 < 1.0
+        gap = -1.0 if inside else np.min(np.hypot(xs - ring_radius, zs + h - ball_z)) - ball_radius
         lo, hi = (lo, h) if gap > 0 else (h, hi)
     return 0.5 * (lo + hi)
 
@@ -154,7 +155,12 @@ class FreeBody:
         d.qvel[self.dadr:self.dadr + 6] = 0.0
 
     def pos(self, d: mujoco.MjData) -> np.ndarray:
+        """The body's origin (an object's bottom centre when upright)."""
         return d.xpos[self.body]
+
+    def com(self, d: mujoco.MjData) -> np.ndarray:
+        """Its centre of mass: where a ball or a leaning egg is, whatever it turned by."""
+        return d.xipos[self.body]
 
     def speed(self, d: mujoco.MjData) -> float:
         return float(np.linalg.norm(d.qvel[self.dadr:self.dadr + 3]))

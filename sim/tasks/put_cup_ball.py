@@ -80,7 +80,7 @@ class PutCupBallTask(BimanualTask):
     # -- scoring ---------------------------------------------------------------------------------------------
     def score(self, world: Any, s: Stages) -> None:
         d = world.data
-        cup_p, ball_p = self.cup.pos(d), self.ball.pos(d)
+        cup_p, ball_p = self.cup.pos(d), self.ball.com(d) - [0.0, 0.0, BALL.width / 2]  # the ball's bottom
         if min(cup_p[2], ball_p[2]) < FALLEN_Z:
             s.fail("fell off the table")
             return
