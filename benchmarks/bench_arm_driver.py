@@ -38,15 +38,15 @@ COUNTER = textwrap.dedent("""
 """)
 
 
-def _toml(path: Path) -> Path:
-    path.write_text("""
+def _toml(path: Path, robot: str = "omx") -> Path:
+    path.write_text(f"""
 [deployment]
 clock = "sim"
 [hosts.local]
 roles = ["arm"]
 [rigs.bench]
 host = "local"
-robot = "omx"
+robot = "{robot}"
 backend = "sim"
 task = ""
 pace = "realtime"
@@ -65,11 +65,12 @@ def bare_loop(seconds: float) -> dict[str, float]:
     return rk.stats()
 
 
-def driver_loop(seconds: float, endpoint: str, tmp: Path) -> tuple[dict[str, float], dict[str, float]]:
+def driver_loop(seconds: float, endpoint: str, tmp: Path,
+                robot: str = "omx") -> tuple[dict[str, float], dict[str, float]]:
     from services.arm_driver.config import load_driver_config
     from services.arm_driver.service import ArmDriverService
 
-    cfg = load_driver_config(_toml(tmp / "bench.toml"), "bench")
+    cfg = load_driver_config(_toml(tmp / "bench.toml", robot), "bench")
     service = ArmDriverService.build(cfg)
     session = open_session(TransportConfig(listen=[endpoint]))
     service.attach(session)
@@ -105,12 +106,12 @@ def driver_loop(seconds: float, endpoint: str, tmp: Path) -> tuple[dict[str, flo
     return stats, pub
 
 
-def work_per_tick(ticks: int, tmp: Path) -> float:
+def work_per_tick(ticks: int, tmp: Path, robot: str = "omx") -> float:
     """Median compute time of one unpaced tick (both pairs + physics), no Zenoh: the loop's spare time."""
     from services.arm_driver.config import load_driver_config
     from services.arm_driver.service import ArmDriverService
 
-    service = ArmDriverService.build(load_driver_config(_toml(tmp / "work.toml"), "bench"))
+    service = ArmDriverService.build(load_driver_config(_toml(tmp / "work.toml", robot), "bench"))
     rig = service.rig
     for p in rig.driver.pairs:
         rig.driver.set_mode(p, "teleop")
@@ -126,6 +127,9 @@ def work_per_tick(ticks: int, tmp: Path) -> float:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each loop run (default 10 s)")
+    parser.add_argument("--robot", default="omx", choices=["omx", "alpha"],
+                        help="the two sim pairs' robot: omx (5 motors per arm) or alpha (ALPHA-alpha, 7 per "
+                             "arm, model-based compensation; default omx)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -135,9 +139,9 @@ def run(args: argparse.Namespace) -> int:
         s.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
     with tempfile.TemporaryDirectory() as tmp:
-        work = work_per_tick(2000, Path(tmp))
+        work = work_per_tick(2000, Path(tmp), args.robot)
         bare1 = bare_loop(args.seconds / 2)
-        drv, pub = driver_loop(args.seconds, endpoint, Path(tmp))
+        drv, pub = driver_loop(args.seconds, endpoint, Path(tmp), args.robot)
         bare2 = bare_loop(args.seconds / 2)
     bare = {
         "frames": bare1["frames"] + bare2["frames"],
@@ -149,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     for name, st in (
         ("bare RateKeeper loop (halves before/after)", bare),
-        ("arm driver, 2 sim pairs + Zenoh", drv),
+        (f"arm driver, 2 sim {args.robot} pairs + Zenoh", drv),
     ):
         per10k = 1e4 * st["ticks_over_1p5"] / max(st["frames"], 1.0)
         rows.append(

@@ -35,8 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="omx", choices=["omx", "alpha"],
                         help="robot model (default omx; alpha: the bimanual ALPHA-alpha rig, both pairs)")
     parser.add_argument("--task", default=None,
-                        help="task name (default pick_place on omx; on alpha one of put_cup_ball, egg_handling, "
-                             "open_cap, or all)")
+                        help="task name (default pick_place on omx; on alpha one of put_cup_ball, "
+                             "egg_handling, open_cap, or all)")
     parser.add_argument("--object", default="foam_ball", metavar="NAME",
                         help="object name, a comma-separated list, or 'all' (the nine paper objects)")
     parser.add_argument("--episodes", type=int, default=1, metavar="N",
@@ -47,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="robot controller TOML (default: the robot's own, common/robots/<robot>.toml)")
     parser.add_argument("--max-s", type=float, default=None,
                         help="sim seconds before an episode is cut off (default 14 on omx, 25 on alpha)")
-    parser.add_argument("--json", type=Path, metavar="PATH", help="alpha: write every episode's result as JSON")
+    parser.add_argument("--json", type=Path, metavar="PATH",
+                        help="alpha: write every episode's result as JSON")
     out = parser.add_mutually_exclusive_group()
     out.add_argument("--video", type=Path, metavar="PATH",
                      help="write an mp4 of every episode (MuJoCo offscreen render)")

@@ -34,7 +34,9 @@ def bimanual_tasks(arg: str) -> list[str]:
     names = list(BIMANUAL_TASKS) if arg == "all" else [s.strip() for s in arg.split(",") if s.strip()]
     for n in names:
         if n not in BIMANUAL_TASKS:
-            raise ConfigError("--task", "task", f"no ALPHA-alpha task {n!r}", ", ".join(BIMANUAL_TASKS) + ", all")
+            raise ConfigError(
+                "--task", "task", f"no ALPHA-alpha task {n!r}", ", ".join(BIMANUAL_TASKS) + ", all"
+            )
     return names
 
 
@@ -62,8 +64,9 @@ def forces(physics: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def run_task(task: str, episodes: int, seed: int, max_s: float, robot_config: str | None,
-             on_episode: Any) -> list[BimanualResult]:
+def run_task(
+    task: str, episodes: int, seed: int, max_s: float, robot_config: str | None, on_episode: Any
+) -> list[BimanualResult]:
     from biact.experiments.sim_session import SimSession, sim_rig_config
 
     session = SimSession(sim_rig_config("alpha", task, pace="realtime"), robot=robot_config)
@@ -74,8 +77,9 @@ def run_task(task: str, episodes: int, seed: int, max_s: float, robot_config: st
             t0 = time.perf_counter()
             run = session.teleop_episode(f"{task}_seed{s}", s, max_s=max_s)
             stages = {k: v for k, v in run.stages.items() if k != "failed"}
-            r = BimanualResult(task, s, stages, run.success, run.failure, run.sim_s, time.perf_counter() - t0,
-                               run.physics)
+            r = BimanualResult(
+                task, s, stages, run.success, run.failure, run.sim_s, time.perf_counter() - t0, run.physics
+            )
             results.append(r)
             on_episode(r)
     finally:
@@ -89,7 +93,10 @@ def summary(results: list[BimanualResult]) -> str:
         rs = [r for r in results if r.task == task]
         names = list(rs[0].stages)
         labels = STAGE_LABELS.get(task, tuple(names))
-        cells = [f"{label} {sum(r.stages[n] for r in rs)}/{len(rs)}" for n, label in zip(names, labels, strict=False)]
+        cells = [
+            f"{label} {sum(r.stages[n] for r in rs)}/{len(rs)}"
+            for n, label in zip(names, labels, strict=False)
+        ]
         lines.append(f"{task:14s} " + "  ".join(cells) + f"  success {sum(r.success for r in rs)}/{len(rs)}")
         fails = [f"seed {r.seed}: {r.failure or 'stages incomplete'}" for r in rs if not r.success]
         lines.extend(f"    {f}" for f in fails)
@@ -98,16 +105,22 @@ def summary(results: list[BimanualResult]) -> str:
             for k, v in forces(r.physics).items():
                 peak.setdefault(k, []).append(v)
         if peak:
-            lines.append("    " + ", ".join(f"{k} median {np.median(v):.2f} max {np.max(v):.2f}"
-                                          for k, v in sorted(peak.items())))
+            lines.append(
+                "    "
+                + ", ".join(
+                    f"{k} median {np.median(v):.2f} max {np.max(v):.2f}" for k, v in sorted(peak.items())
+                )
+            )
         starts = {}
         for r in rs:
             for k, v in r.physics.items():
                 if k.startswith("start."):
                     starts.setdefault(k[6:], []).append(float(v))
         if starts:
-            lines.append("    start spread: " + ", ".join(f"{k} {min(v):+.3f}..{max(v):+.3f}"
-                                                      for k, v in sorted(starts.items())))
+            lines.append(
+                "    start spread: "
+                + ", ".join(f"{k} {min(v):+.3f}..{max(v):+.3f}" for k, v in sorted(starts.items()))
+            )
     return "\n".join(lines)
 
 
@@ -122,11 +135,16 @@ def run(args: argparse.Namespace) -> int:
 
     def on_episode(r: BimanualResult) -> None:
         st = "  ".join(f"{k} {'yes' if v else 'no '}" for k, v in r.stages.items())
-        f = ", ".join(f"{k.split('.')[0]} {v:.1f}" for k, v in forces(r.physics).items()
-                      if k.endswith("peak_grip_force_n"))
+        f = ", ".join(
+            f"{k.split('.')[0]} {v:.1f}"
+            for k, v in forces(r.physics).items()
+            if k.endswith("peak_grip_force_n")
+        )
         why = f"  ({r.failure})" if r.failure else ""
-        tqdm.write(f"{r.task:13s} seed {r.seed:3d}: {st}  peak N: {f}  {r.sim_s:4.1f} s sim in "
-                   f"{r.wall_s:5.1f} s{why}")
+        tqdm.write(
+            f"{r.task:13s} seed {r.seed:3d}: {st}  peak N: {f}  {r.sim_s:4.1f} s sim in "
+            f"{r.wall_s:5.1f} s{why}"
+        )
         bar.update(1)
 
     t0 = time.perf_counter()

@@ -26,8 +26,9 @@ FOREARM = 0.16  # j3 -> j5
 GRIP_OFFSET = 0.11  # j5 -> the grip centre site (`<arm>_grip_center`)
 
 # j1, j2, j3, j5, j6 (j4 is held at zero); sim.robots.alpha.LIMITS
-LIMITS = np.array([[-0.9 * math.pi, 0.9 * math.pi], [-1.8, 1.6], [-1.6, 1.6], [-1.8, 1.8],
-                   [-0.9 * math.pi, 0.9 * math.pi]])
+LIMITS = np.array(
+    [[-0.9 * math.pi, 0.9 * math.pi], [-1.8, 1.6], [-1.6, 1.6], [-1.8, 1.8], [-0.9 * math.pi, 0.9 * math.pi]]
+)
 
 _L2 = math.hypot(*UPPER)
 _L2_ELEV = math.atan2(UPPER[1], UPPER[0])

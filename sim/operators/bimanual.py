@@ -121,8 +121,9 @@ class _Hand:
 class BimanualOperator:
     """step_pairs({pair: (pos, vel, tau)}, t) -> {pair: hand torque [7]} for both leaders."""
 
-    def __init__(self, pairs: tuple[str, ...], kinematics: dict[str, AlphaKinematics],
-                 params: HandParams | None = None) -> None:
+    def __init__(
+        self, pairs: tuple[str, ...], kinematics: dict[str, AlphaKinematics], params: HandParams | None = None
+    ) -> None:
         self.pairs = tuple(pairs)
         self.kin = kinematics
         self.params = params or HandParams()
@@ -149,8 +150,9 @@ class BimanualOperator:
             q = np.asarray(start_q[pair], float)
             pos, pitch, roll = self.kin[pair].fk(q)
             pose = Pose(pos, pitch, roll)
-            self.hands[pair] = _Hand(self.kin[pair], pose.copy(), pose.copy(), g_target=float(q[GRIPPER]),
-                                     q_last=q[:6].copy())
+            self.hands[pair] = _Hand(
+                self.kin[pair], pose.copy(), pose.copy(), g_target=float(q[GRIPPER]), q_last=q[:6].copy()
+            )
         self.step_index, self.step_t0, self.finished_at = 0, 0.0, None
         self.log = [(self.steps[0].name, 0.0)] if self.steps else []
         self._enter(0)
@@ -192,8 +194,9 @@ class BimanualOperator:
         return max((h.grasp_tau for h in self.hands.values()), default=0.0)
 
     # -- tick ----------------------------------------------------------------------------------------------
-    def step_pairs(self, states: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]],
-                   t: float) -> dict[str, np.ndarray]:
+    def step_pairs(
+        self, states: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]], t: float
+    ) -> dict[str, np.ndarray]:
         """One tick: states[pair] = the leader's (pos, vel, tau) as the controller sees them."""
         p = self.params
         if self.step_index < len(self.steps):

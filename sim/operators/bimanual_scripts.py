@@ -43,7 +43,18 @@ def put_cup_ball(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[S
     c_grasp = Pose(np.array([cup[0], cup[1], cz]), lp)
     c_above = Pose(c_grasp.p + [0, 0, 0.07 + u(-0.01, 0.01)], lp)
     c_lift = Pose(c_grasp.p + [0, 0, 0.045 + u(-0.005, 0.01)], lp)
-    c_over = Pose(np.array([place[0], place[1], c_lift.p[2]]) + np.r_[u(-0.006, 0.006, ), u(-0.006, 0.006), 0], 1.0)
+    c_over = Pose(
+        np.array([place[0], place[1], c_lift.p[2]])
+        + np.r_[
+            u(
+                -0.006,
+                0.006,
+            ),
+            u(-0.006, 0.006),
+            0,
+        ],
+        1.0,
+    )
     c_down = Pose(np.array([c_over.p[0], c_over.p[1], cz + 0.003]), 1.0)
     c_away = Pose(c_down.p + [-0.06, 0.12, 0.10], 1.0)
     b_grasp = Pose(np.array([ball[0], ball[1], bz]), rp)
@@ -56,19 +67,32 @@ def put_cup_ball(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[S
     b_away = Pose(b_drop.p + [-0.05, -0.10, 0.06], 1.0)
     hold = Move(grip="hold")
     return [
-        Step("settle", 0.3, {"left": Move(grip="open", width=cup_w), "right": Move(grip="open", width=ball_w)}),
-        Step("approach", 1.3, {"left": Move(c_above, "open", cup_w, arc=u(0, 0.03)),
-                               "right": Move(b_above, "open", ball_w, arc=u(0, 0.03))}),
+        Step(
+            "settle", 0.3, {"left": Move(grip="open", width=cup_w), "right": Move(grip="open", width=ball_w)}
+        ),
+        Step(
+            "approach",
+            1.3,
+            {
+                "left": Move(c_above, "open", cup_w, arc=u(0, 0.03)),
+                "right": Move(b_above, "open", ball_w, arc=u(0, 0.03)),
+            },
+        ),
         Step("descend", 0.7, {"left": Move(c_grasp, "open", cup_w), "right": Move(b_grasp, "open", ball_w)}),
         Step("close", 0.0, {"left": Move(grip="close"), "right": Move(grip="close")}),
         Step("settle_grasp", 0.25, {"left": hold, "right": hold}),
         Step("lift", 0.7, {"left": Move(c_lift, "hold"), "right": Move(b_lift, "hold")}),
-        Step("carry_cup", 1.4, {"left": Move(c_over, "hold", arc=u(0, 0.02)),
-                                "right": Move(b_wait, "hold", arc=u(0, 0.02))}),
+        Step(
+            "carry_cup",
+            1.4,
+            {"left": Move(c_over, "hold", arc=u(0, 0.02)), "right": Move(b_wait, "hold", arc=u(0, 0.02))},
+        ),
         Step("lower_cup", 0.6, {"left": Move(c_down, "hold"), "right": hold}),
         Step("release_cup", 0.5, {"left": Move(grip="release", width=cup_w), "right": hold}),
         Step("left_away", 0.8, {"left": Move(c_away, "release", cup_w), "right": hold}),
-        Step("ball_over_cup", 1.0, {"left": Move(grip="keep"), "right": Move(b_over, "hold", arc=u(0, 0.02))}),
+        Step(
+            "ball_over_cup", 1.0, {"left": Move(grip="keep"), "right": Move(b_over, "hold", arc=u(0, 0.02))}
+        ),
         Step("lower_ball", 0.5, {"right": Move(b_drop, "hold")}),
         Step("release_ball", 0.5, {"right": Move(grip="release", width=ball_w)}),
         Step("right_away", 0.7, {"right": Move(b_away, "release", ball_w)}),
@@ -95,15 +119,18 @@ def egg_handling(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[S
         above[side] = Pose(grasp[side].p + [0, 0, 0.06 + u(-0.01, 0.01)], pitch)
         lift[side] = Pose(grasp[side].p + [0, 0, 0.05 + u(-0.005, 0.01)], pitch)
         sz = seat[2] + half
-        over[side] = Pose(np.array([seat[0] + u(-0.004, 0.004), seat[1] + u(-0.004, 0.004), lift[side].p[2]]),
-                          1.1)
+        over[side] = Pose(
+            np.array([seat[0] + u(-0.004, 0.004), seat[1] + u(-0.004, 0.004), lift[side].p[2]]), 1.1
+        )
         down[side] = Pose(np.array([over[side].p[0], over[side].p[1], sz + 0.009 + u(0, 0.003)]), 1.1)
         away[side] = Pose(down[side].p + [-0.05, sign * 0.06, 0.07], 1.1)
     hold = Move(grip="hold", limit=EGG_HOLD_LIMIT)
 
     def both(**kw) -> dict[str, Move]:  # noqa: ANN003
-        return {side: Move(**{k: (v[side] if isinstance(v, dict) else v) for k, v in kw.items()})
-                for side in ("left", "right")}
+        return {
+            side: Move(**{k: (v[side] if isinstance(v, dict) else v) for k, v in kw.items()})
+            for side in ("left", "right")
+        }
 
     return [
         Step("settle", 0.3, both(grip="open", width=w)),
@@ -162,13 +189,23 @@ def open_cap(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[Step]
     hold_r, hold_l = Move(grip="hold"), Move(grip="hold")
     steps = [
         Step("settle", 0.3, {"left": Move(grip="open", width=bw), "right": Move(grip="open", width=bw)}),
-        Step("approach", 1.3, {"left": Move(l_wait, "open", bw), "right": Move(r_above, "open", bw, arc=u(0, 0.03))}),
+        Step(
+            "approach",
+            1.3,
+            {"left": Move(l_wait, "open", bw), "right": Move(r_above, "open", bw, arc=u(0, 0.03))},
+        ),
         Step("descend", 0.7, {"right": Move(r_grasp, "open", bw)}),
         Step("grasp", 0.0, {"right": Move(grip="close", threshold=BOTTLE_THRESHOLD)}),
         Step("settle_grasp", 0.25, {"right": hold_r}),
         Step("lift", 0.7, {"right": Move(r_lift, "hold")}),
-        Step("to_handover", 1.3, {"left": Move(l_ready, "open", bw, arc=u(0, 0.02)),
-                                  "right": Move(r_hand, "hold", arc=u(0, 0.02))}),
+        Step(
+            "to_handover",
+            1.3,
+            {
+                "left": Move(l_ready, "open", bw, arc=u(0, 0.02)),
+                "right": Move(r_hand, "hold", arc=u(0, 0.02)),
+            },
+        ),
         Step("left_in", 0.8, {"left": Move(l_grasp, "open", bw), "right": hold_r}),
         Step("left_grasp", 0.0, {"left": Move(grip="close", threshold=HOLD_THRESHOLD), "right": hold_r}),
         Step("settle_handover", 0.3, {"left": hold_l, "right": hold_r}),
@@ -179,7 +216,9 @@ def open_cap(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[Step]
     for k in range(STROKES):
         steps += [
             Step(f"down_{k}", 0.6, {"left": hold_l, "right": Move(r_cap, "open", cw)}),
-            Step(f"grip_cap_{k}", 0.0, {"left": hold_l, "right": Move(grip="close", threshold=CAP_THRESHOLD)}),
+            Step(
+                f"grip_cap_{k}", 0.0, {"left": hold_l, "right": Move(grip="close", threshold=CAP_THRESHOLD)}
+            ),
             Step(f"settle_cap_{k}", 0.2, {"left": hold_l, "right": hold_r}),
             Step(f"turn_{k}", 1.6, {"left": hold_l, "right": Move(r_turned, "hold")}),
             Step(f"let_go_{k}", 0.4, {"left": hold_l, "right": Move(grip="release", width=cw)}),

@@ -133,8 +133,8 @@ def build_scene(pairs: tuple[str, ...] = ("left", "right"), *, timestep: float =
             name=f"{pair}_gripper", pos=[0.0, 0, 0.05], quat=look_quat((1, 0, -0.4), (0, 0, 1)), fovy=75)
     spec.worldbody.add_camera(name="overhead", pos=[0.25, 0, 0.9], quat=look_quat((0, 0, -1), (1, 0, 0)),
                               fovy=60)
-    spec.worldbody.add_camera(name="side", pos=[0.75, 0.45, 0.45], quat=look_quat((-0.5, -0.45, -0.4), (0, 0, 1)),
-                              fovy=60)
+    spec.worldbody.add_camera(name="side", pos=[0.75, 0.45, 0.45],
+                              quat=look_quat((-0.5, -0.45, -0.4), (0, 0, 1)), fovy=60)
     return scene
 
 

@@ -28,42 +28,84 @@ LIFT_MIN = 0.012  # m above where it started before a grasp counts as a pick
 FALLEN_Z = -0.05  # below the table top: it fell off
 
 
-def _cup_wall(n: int, radius: float, r_capsule: float, half_len: float, z: float, share: float) -> tuple[Part, ...]:
-    return tuple(Part("capsule", (r_capsule, half_len), (radius * math.cos(a), radius * math.sin(a), z), share / n)
-                 for a in (2 * math.pi * i / n for i in range(n)))
+def _cup_wall(
+    n: int, radius: float, r_capsule: float, half_len: float, z: float, share: float
+) -> tuple[Part, ...]:
+    return tuple(
+        Part("capsule", (r_capsule, half_len), (radius * math.cos(a), radius * math.sin(a), z), share / n)
+        for a in (2 * math.pi * i / n for i in range(n))
+    )
 
 
 CUP = ObjectSpec(
-    "cup", 52, 20, "high", False,
-    (Part("cylinder", (0.024, 0.002), (0.0, 0.0, 0.002), 0.25),
-     *_cup_wall(20, 0.022, 0.004, 0.026, 0.034, 0.75)),
-    stiffness_n_per_m=20_000, friction=0.45, rgba=(0.2, 0.55, 0.85, 1),
+    "cup",
+    52,
+    20,
+    "high",
+    False,
+    (
+        Part("cylinder", (0.024, 0.002), (0.0, 0.0, 0.002), 0.25),
+        *_cup_wall(20, 0.022, 0.004, 0.026, 0.034, 0.75),
+    ),
+    stiffness_n_per_m=20_000,
+    friction=0.45,
+    rgba=(0.2, 0.55, 0.85, 1),
     notes="stiff plastic tumbler (PP, 1.5 mm wall): ring stiffness of a short tube at the rim, tens of kN/m; "
-          "open top, 36 mm clear inside; the wall is 20 upright capsules (MuJoCo has no hollow primitive)",
+    "open top, 36 mm clear inside; the wall is 20 upright capsules (MuJoCo has no hollow primitive)",
 )
 BALL = ObjectSpec(
-    "ball", 32, 12, "medium", False, (Part("sphere", (0.016,), (0.0, 0.0, 0.016), 1.0),),
-    stiffness_n_per_m=8_000, friction=0.8, rgba=(0.9, 0.25, 0.2, 1),
+    "ball",
+    32,
+    12,
+    "medium",
+    False,
+    (Part("sphere", (0.016,), (0.0, 0.0, 0.016), 1.0),),
+    stiffness_n_per_m=8_000,
+    friction=0.8,
+    rgba=(0.9, 0.25, 0.2, 1),
     notes="rubber toy ball: Hertz contact of a 32 mm rubber sphere (E ~ 2 MPa) linearized at 3 N",
 )
 EGG = ObjectSpec(
-    "egg", 44, 58, "very_high", False, (Part("ellipsoid", (0.022, 0.022, 0.0285), (0.0, 0.0, 0.0285), 1.0),),
-    stiffness_n_per_m=120_000, friction=0.4, damage=Damage(break_force_n=30.0), rgba=(0.96, 0.9, 0.8, 1),
+    "egg",
+    44,
+    58,
+    "very_high",
+    False,
+    (Part("ellipsoid", (0.022, 0.022, 0.0285), (0.0, 0.0, 0.0285), 1.0),),
+    stiffness_n_per_m=120_000,
+    friction=0.4,
+    damage=Damage(break_force_n=30.0),
+    rgba=(0.96, 0.9, 0.8, 1),
     notes="hen egg (44 x 57 mm, 58 g): shell stiffness about 120 N/mm and static failure at 30-40 N "
-          "(compression between plates, poultry-science literature); the lower end is the limit, since a "
-          "finger's contact is smaller than a plate's",
+    "(compression between plates, poultry-science literature); the lower end is the limit, since a "
+    "finger's contact is smaller than a plate's",
 )
 BOTTLE = ObjectSpec(
-    "bottle", 44, 120, "high", False,
-    (Part("cylinder", (0.022, 0.035), (0.0, 0.0, 0.035), 0.92),
-     Part("cylinder", (0.011, 0.006), (0.0, 0.0, 0.076), 0.08)),
-    stiffness_n_per_m=15_000, friction=0.45, rgba=(0.7, 0.85, 0.95, 0.8),
+    "bottle",
+    44,
+    120,
+    "high",
+    False,
+    (
+        Part("cylinder", (0.022, 0.035), (0.0, 0.0, 0.035), 0.92),
+        Part("cylinder", (0.011, 0.006), (0.0, 0.0, 0.076), 0.08),
+    ),
+    stiffness_n_per_m=15_000,
+    friction=0.45,
+    rgba=(0.7, 0.85, 0.95, 0.8),
     notes="small full PET bottle (44 mm, 70 mm body, 110 ml of water): the liquid stiffens the wall "
-          "(tens of kN/m at a finger); a full bottle has no free surface to slosh",
+    "(tens of kN/m at a finger); a full bottle has no free surface to slosh",
 )
 CAP = ObjectSpec(
-    "cap", 30, 4, "very_high", False, (Part("cylinder", (0.015, 0.009), (0.0, 0.0, 0.009), 1.0),),
-    stiffness_n_per_m=60_000, friction=0.7, rgba=(0.2, 0.3, 0.8, 1),
+    "cap",
+    30,
+    4,
+    "very_high",
+    False,
+    (Part("cylinder", (0.015, 0.009), (0.0, 0.0, 0.009), 1.0),),
+    stiffness_n_per_m=60_000,
+    friction=0.7,
+    rgba=(0.2, 0.3, 0.8, 1),
     notes="ribbed HDPE cap: rigid at a finger; the ribs give a high friction coefficient",
 )
 
@@ -86,13 +128,23 @@ SEAT_BALLS = 8
 SEAT_BALL_R = 0.005
 
 
-def add_seat(body: mujoco.MjsBody, name: str, ring_radius: float, z: float,
-             rgba: tuple[float, float, float, float] = (0.55, 0.5, 0.45, 1)) -> None:
+def add_seat(
+    body: mujoco.MjsBody,
+    name: str,
+    ring_radius: float,
+    z: float,
+    rgba: tuple[float, float, float, float] = (0.55, 0.5, 0.45, 1),
+) -> None:
     """A ring of small spheres at height z on `body`: a round object set on it stays put (an egg cup)."""
     for i in range(SEAT_BALLS):
         a = 2 * math.pi * i / SEAT_BALLS
-        g = body.add_geom(name=f"{name}_s{i}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[SEAT_BALL_R, 0, 0],
-                          pos=[ring_radius * math.cos(a), ring_radius * math.sin(a), z], rgba=list(rgba))
+        g = body.add_geom(
+            name=f"{name}_s{i}",
+            type=mujoco.mjtGeom.mjGEOM_SPHERE,
+            size=[SEAT_BALL_R, 0, 0],
+            pos=[ring_radius * math.cos(a), ring_radius * math.sin(a), z],
+            rgba=list(rgba),
+        )
         g.friction = [0.8, 0.01, 0.001]
         g.condim = 4
 
@@ -101,8 +153,14 @@ def add_stand(spec: mujoco.MjSpec, name: str, pos: tuple[float, float], ring_rad
     """A heavy free stand (a 6 mm disc) with a seat on top: where a round object waits to be picked."""
     body = spec.worldbody.add_body(name=name, pos=[pos[0], pos[1], 0.0])
     body.add_freejoint(name=f"{name}_free")
-    g = body.add_geom(name=f"{name}_base", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[ring_radius + 0.01, 0.003, 0],
-                      pos=[0, 0, 0.003], mass=0.3, rgba=[0.55, 0.5, 0.45, 1])
+    g = body.add_geom(
+        name=f"{name}_base",
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        size=[ring_radius + 0.01, 0.003, 0],
+        pos=[0, 0, 0.003],
+        mass=0.3,
+        rgba=[0.55, 0.5, 0.45, 1],
+    )
     g.friction = [1.0, 0.01, 0.001]
     add_seat(body, name, ring_radius, 0.006 + SEAT_BALL_R)
     return body
@@ -150,9 +208,9 @@ class FreeBody:
         return cls(b, int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j]))
 
     def place(self, d: mujoco.MjData, xyz: np.ndarray, yaw: float = 0.0) -> None:
-        d.qpos[self.qadr:self.qadr + 3] = xyz
-        d.qpos[self.qadr + 3:self.qadr + 7] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
-        d.qvel[self.dadr:self.dadr + 6] = 0.0
+        d.qpos[self.qadr : self.qadr + 3] = xyz
+        d.qpos[self.qadr + 3 : self.qadr + 7] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+        d.qvel[self.dadr : self.dadr + 6] = 0.0
 
     def pos(self, d: mujoco.MjData) -> np.ndarray:
         """The body's origin (an object's bottom centre when upright)."""
@@ -163,7 +221,7 @@ class FreeBody:
         return d.xipos[self.body]
 
     def speed(self, d: mujoco.MjData) -> float:
-        return float(np.linalg.norm(d.qvel[self.dadr:self.dadr + 3]))
+        return float(np.linalg.norm(d.qvel[self.dadr : self.dadr + 3]))
 
     def tilt(self, d: mujoco.MjData) -> float:
         """Angle (rad) of the body's z axis from vertical."""
@@ -180,14 +238,20 @@ class BimanualTask:
     # (object body, pair whose gripper may hold it, ObjectSpec): one grasp monitor each
     monitored: tuple[tuple[str, str, ObjectSpec], ...] = ()
 
-    def __init__(self, pairs: tuple[str, ...] = PAIRS, object_name: str | None = None,
-                 pick_deadline_s: float | None = None) -> None:
+    def __init__(
+        self,
+        pairs: tuple[str, ...] = PAIRS,
+        object_name: str | None = None,
+        pick_deadline_s: float | None = None,
+    ) -> None:
         if tuple(pairs) != PAIRS:
             from common.errors import ConfigError
 
             raise ConfigError("--task", "task", f"{self.name} needs the pairs {PAIRS}, got {tuple(pairs)}")
         if object_name not in (None, "", self.object_name):
-            raise ValueError(f"task {self.name} has its own objects ({self.object_name}), not {object_name!r}")
+            raise ValueError(
+                f"task {self.name} has its own objects ({self.object_name}), not {object_name!r}"
+            )
         self.pairs = tuple(pairs)
         self.pair = pairs[0]  # what single-pair code (recording, the session) takes as the rig's pair
         self.base = {p: np.zeros(3) for p in pairs}
@@ -216,8 +280,10 @@ class BimanualTask:
         m, d = world.model, world.data
         if self._model is not m:
             self._bind(m)
-            self.monitors = {body: GraspMonitor(m, obj, f"grasp_{body}", body, f"{pair}_follower_grip_center")
-                             for body, pair, obj in self.monitored}
+            self.monitors = {
+                body: GraspMonitor(m, obj, f"grasp_{body}", body, f"{pair}_follower_grip_center")
+                for body, pair, obj in self.monitored
+            }
             self._model = m
         rng = np.random.default_rng(seed)
         self.start = self.place_objects(d, rng)
@@ -235,8 +301,9 @@ class BimanualTask:
         pass
 
     def _bind(self, m: mujoco.MjModel) -> None:
-        self._fingers = {p: (m.body(f"{p}_follower_finger_l").id, m.body(f"{p}_follower_finger_r").id)
-                         for p in self.pairs}
+        self._fingers = {
+            p: (m.body(f"{p}_follower_finger_l").id, m.body(f"{p}_follower_finger_r").id) for p in self.pairs
+        }
         self._table = m.geom("table").id
         self.bind(m)
 
@@ -266,8 +333,9 @@ class BimanualTask:
 
     def damage(self) -> str:
         """The first damage any monitor saw ("" if none)."""
-        return next((f"{body}: {mon.record.damage_detail}" for body, mon in self.monitors.items()
-                     if mon.damaged), "")
+        return next(
+            (f"{body}: {mon.record.damage_detail}" for body, mon in self.monitors.items() if mon.damaged), ""
+        )
 
     def physics(self) -> dict[str, float | str]:
         """Each monitored object's grasp record, keys `<body>.<field>`, plus the task's own figures."""
@@ -290,8 +358,11 @@ class BimanualTask:
         if dmg:
             s.fail(dmg)
             return s.as_dict()
-        if (self.pick_deadline_s is not None and not s.done[self.stage_names[0]]
-                and world.tick * world.dt > self.pick_deadline_s):
+        if (
+            self.pick_deadline_s is not None
+            and not s.done[self.stage_names[0]]
+            and world.tick * world.dt > self.pick_deadline_s
+        ):
             s.fail(f"not picked up by {self.pick_deadline_s:.1f} s")
             return s.as_dict()
         self.score(world, s)
@@ -301,5 +372,17 @@ class BimanualTask:
         raise NotImplementedError
 
 
-__all__ = ["BALL", "BOTTLE", "CAP", "CUP", "EGG", "PAIRS", "BimanualTask", "FreeBody", "Stages", "add_seat",
-           "add_stand", "seat_height"]
+__all__ = [
+    "BALL",
+    "BOTTLE",
+    "CAP",
+    "CUP",
+    "EGG",
+    "PAIRS",
+    "BimanualTask",
+    "FreeBody",
+    "Stages",
+    "add_seat",
+    "add_stand",
+    "seat_height",
+]

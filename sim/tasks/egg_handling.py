@@ -5,7 +5,7 @@ sets it in its seat of the egg tray in the middle of the table. Stages, from wor
 - #2 `move`: both still held, each over its seat in the place area;
 - #3 `place`: both eggs rest in their seats, touched by no gripper.
 
-An egg breaks when the force of one finger (or the table) on it passes its break limit (sim.tasks.bimanual.EGG,
+An egg breaks when the force of one finger (or the table) on it passes its limit (sim.tasks.bimanual.EGG,
 watched at 1 kHz by a grasp monitor per egg); a broken egg fails the episode with the force in the reason.
 An egg set down carelessly (released too high or off its seat) rolls: it ends on the table, and the
 episode fails ("egg rolled off"). So does one dropped after the pick.
@@ -20,9 +20,20 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from sim.tasks.bimanual import (EGG, FALLEN_Z, LIFT_MIN, REST_SPEED, SEAT_BALL_R, BimanualTask, FreeBody, Stages,
-                                add_seat, add_stand, seat_height)
 from sim.objects import add_object
+from sim.tasks.bimanual import (
+    EGG,
+    FALLEN_Z,
+    LIFT_MIN,
+    REST_SPEED,
+    SEAT_BALL_R,
+    BimanualTask,
+    FreeBody,
+    Stages,
+    add_seat,
+    add_stand,
+    seat_height,
+)
 
 EGG_START = {"left": (0.20, 0.20), "right": (0.20, -0.20)}
 START_JITTER = 0.02  # m, uniform per axis
@@ -42,9 +53,13 @@ class EggHandlingTask(BimanualTask):
 
     def build_objects(self, spec: mujoco.MjSpec) -> None:
         ts = spec.option.timestep
-        tray = spec.worldbody.add_geom(name="egg_tray", type=mujoco.mjtGeom.mjGEOM_BOX,
-                                       pos=[SEATS["left"][0], 0.0, TRAY_TOP / 2],
-                                       size=[0.035, 0.11, TRAY_TOP / 2], rgba=[0.35, 0.6, 0.35, 1])
+        tray = spec.worldbody.add_geom(
+            name="egg_tray",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            pos=[SEATS["left"][0], 0.0, TRAY_TOP / 2],
+            size=[0.035, 0.11, TRAY_TOP / 2],
+            rgba=[0.35, 0.6, 0.35, 1],
+        )
         tray.friction = [1.0, 0.01, 0.001]
         for pair, (x, y) in SEATS.items():
             seat = spec.worldbody.add_body(name=f"seat_{pair}", pos=[x, y, 0.0])
@@ -90,8 +105,12 @@ class EggHandlingTask(BimanualTask):
             held[p] = self.held_by(touch, p)
             dist = float(np.hypot(*(pos[:2] - np.asarray(SEATS[p]))))
             over[p] = dist < OVER_SEAT
-            rested[p] = (dist < IN_SEAT and self.seat_body[p] in touch and not self.touched_by_any_gripper(touch)
-                         and egg.speed(d) < REST_SPEED)
+            rested[p] = (
+                dist < IN_SEAT
+                and self.seat_body[p] in touch
+                and not self.touched_by_any_gripper(touch)
+                and egg.speed(d) < REST_SPEED
+            )
             if s.done["pick"] and -1 in touch:
                 s.fail(f"egg {p} " + ("rolled off its seat" if s.done["move"] and not held[p] else "dropped"))
                 return

@@ -54,12 +54,32 @@ class OpenCapTask(BimanualTask):
         j.armature = 1e-5
         j.damping = [1e-4, 0, 0]
         solref, solimp = CAP.contact_parameters(ts)
-        g = cap.add_geom(name="cap_g", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.015, CAP_HEIGHT / 2, 0],
-                         pos=[0, 0, CAP_HEIGHT / 2], mass=CAP.mass, rgba=list(CAP.parts[0].rgba or CAP.rgba))
-        g.condim, g.friction, g.solref, g.solimp, g.priority = 4, CAP.friction_coefficients(), solref, solimp, 2
+        g = cap.add_geom(
+            name="cap_g",
+            type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            size=[0.015, CAP_HEIGHT / 2, 0],
+            pos=[0, 0, CAP_HEIGHT / 2],
+            mass=CAP.mass,
+            rgba=list(CAP.parts[0].rgba or CAP.rgba),
+        )
+        g.condim, g.friction, g.solref, g.solimp, g.priority = (
+            4,
+            CAP.friction_coefficients(),
+            solref,
+            solimp,
+            2,
+        )
         # a mark on the cap so the turn shows on camera
-        cap.add_geom(name="cap_mark", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.012, 0.002, 0.0005],
-                     pos=[0.0, 0, CAP_HEIGHT + 0.0005], rgba=[1, 1, 1, 1], contype=0, conaffinity=0, mass=1e-5)
+        cap.add_geom(
+            name="cap_mark",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.012, 0.002, 0.0005],
+            pos=[0.0, 0, CAP_HEIGHT + 0.0005],
+            rgba=[1, 1, 1, 1],
+            contype=0,
+            conaffinity=0,
+            mass=1e-5,
+        )
         f = "left_follower"
         from sim.tasks.grasp_physics import add_grasp_sensors
 
@@ -77,7 +97,9 @@ class OpenCapTask(BimanualTask):
 
         m = world.model
         if getattr(self, "_left_model", None) is not m:
-            self.left_monitor = GraspMonitor(m, BOTTLE, "grasp_bottle_left", "bottle", "left_follower_grip_center")
+            self.left_monitor = GraspMonitor(
+                m, BOTTLE, "grasp_bottle_left", "bottle", "left_follower_grip_center"
+            )
             self._left_model = m
         self.left_monitor.reset()
         world.monitors["grasp_bottle_left"] = self.left_monitor

@@ -23,7 +23,17 @@ import mujoco
 import numpy as np
 
 from sim.objects import add_object
-from sim.tasks.bimanual import BALL, CUP, FALLEN_Z, LIFT_MIN, REST_SPEED, BimanualTask, FreeBody, Stages, add_stand
+from sim.tasks.bimanual import (
+    BALL,
+    CUP,
+    FALLEN_Z,
+    LIFT_MIN,
+    REST_SPEED,
+    BimanualTask,
+    FreeBody,
+    Stages,
+    add_stand,
+)
 
 CUP_START = (0.21, 0.20)
 BALL_START = (0.21, -0.20)
@@ -48,9 +58,16 @@ class PutCupBallTask(BimanualTask):
         add_object(spec, CUP, (*CUP_START, 0.0), body_name="cup", timestep=ts)
         add_stand(spec, "ball_stand", BALL_START, BALL_STAND_RING)
         add_object(spec, BALL, (*BALL_START, 0.01), body_name="ball", timestep=ts)
-        spec.worldbody.add_geom(name="place_area", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
-                                pos=[*PLACE_CENTER, 0.0004], size=[PLACE_RADIUS, 0.0004, 0],
-                                rgba=[0.2, 0.8, 0.3, 0.6], contype=0, conaffinity=0, group=2)
+        spec.worldbody.add_geom(
+            name="place_area",
+            type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            pos=[*PLACE_CENTER, 0.0004],
+            size=[PLACE_RADIUS, 0.0004, 0],
+            rgba=[0.2, 0.8, 0.3, 0.6],
+            contype=0,
+            conaffinity=0,
+            group=2,
+        )
 
     def bind(self, m: mujoco.MjModel) -> None:
         self.cup, self.ball, self.stand = (FreeBody.bind(m, n) for n in ("cup", "ball", "ball_stand"))
@@ -68,14 +85,22 @@ class PutCupBallTask(BimanualTask):
         self.stand.place(d, np.r_[ball_xy, 0.0])
         self.ball.place(d, np.r_[ball_xy, self._ball_z + 0.0005])
         self.cup_start_z, self.ball_start_z = 0.0005, self._ball_z
-        return {"cup_x": float(cup_xy[0]), "cup_y": float(cup_xy[1]), "cup_yaw": yaw,
-                "ball_x": float(ball_xy[0]), "ball_y": float(ball_xy[1])}
+        return {
+            "cup_x": float(cup_xy[0]),
+            "cup_y": float(cup_xy[1]),
+            "cup_yaw": yaw,
+            "ball_x": float(ball_xy[0]),
+            "ball_y": float(ball_xy[1]),
+        }
 
     # -- what the operator looks at ----------------------------------------------------------------------
     def observe(self, world: Any) -> dict[str, np.ndarray]:
         d = world.data
-        return {"cup": self.cup.pos(d).copy(), "ball": self.ball.pos(d).copy(),
-                "place": np.r_[PLACE_CENTER, 0.0]}
+        return {
+            "cup": self.cup.pos(d).copy(),
+            "ball": self.ball.pos(d).copy(),
+            "place": np.r_[PLACE_CENTER, 0.0],
+        }
 
     # -- scoring ---------------------------------------------------------------------------------------------
     def score(self, world: Any, s: Stages) -> None:
@@ -94,8 +119,14 @@ class PutCupBallTask(BimanualTask):
         cup_on_table = -1 in tc
         ball_over = float(np.hypot(*(ball_p[:2] - cup_p[:2])))
         if not s.done["pick"]:
-            if (cup_held and ball_held and not cup_on_table and cup_p[2] > self.cup_start_z + LIFT_MIN
-                    and self.stand.body not in tb and ball_p[2] > self.ball_start_z + LIFT_MIN):
+            if (
+                cup_held
+                and ball_held
+                and not cup_on_table
+                and cup_p[2] > self.cup_start_z + LIFT_MIN
+                and self.stand.body not in tb
+                and ball_p[2] > self.ball_start_z + LIFT_MIN
+            ):
                 s.latch("pick")
             return
         if -1 in tb:
@@ -105,14 +136,25 @@ class PutCupBallTask(BimanualTask):
             s.fail("cup set down outside the place area")
             return
         if not s.done["place_move"]:
-            cup_placed = cup_on_table and not cup_held and in_area and tilt < UPRIGHT and not (
-                self.touched_by_any_gripper(tc))
+            cup_placed = (
+                cup_on_table
+                and not cup_held
+                and in_area
+                and tilt < UPRIGHT
+                and not (self.touched_by_any_gripper(tc))
+            )
             if cup_placed and ball_held and ball_over < CUP_INNER and ball_p[2] > cup_p[2] + CUP_HEIGHT:
                 s.latch("place_move")
             return
         ball_in = ball_over < CUP_INNER and self.cup.body in tb and ball_p[2] > cup_p[2]
-        if (ball_in and not self.touched_by_any_gripper(tb) and self.ball.speed(d) < REST_SPEED
-                and in_area and tilt < UPRIGHT and not cup_held):
+        if (
+            ball_in
+            and not self.touched_by_any_gripper(tb)
+            and self.ball.speed(d) < REST_SPEED
+            and in_area
+            and tilt < UPRIGHT
+            and not cup_held
+        ):
             s.latch("ball_in_cup")
 
     def extra_physics(self) -> dict[str, float | str]:
