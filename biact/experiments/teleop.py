@@ -54,7 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="write an mp4 of every episode (MuJoCo offscreen render)")
     out.add_argument("--keyframes", type=Path, metavar="DIR",
                      help="write PNG keyframes at each phase change into DIR")
-    parser.add_argument("--camera", default="side", help="camera for --video/--keyframes (default side)")
+    parser.add_argument("--camera", default="side",
+                        help="camera for --video/--keyframes (default side; alpha also has overhead, "
+                             "left_gripper, right_gripper)")
     parser.add_argument("--fps", type=int, default=30, help="video frame rate (default 30)")
     parser.add_argument("--plot-hardness", type=Path, metavar="PATH",
                         help="write the steady grasp torque per object, grouped by hardness (PNG)")
@@ -279,8 +281,9 @@ def run(args: argparse.Namespace) -> int:
     if args.robot == "alpha":
         from biact.experiments import teleop_bimanual
 
-        if args.video or args.keyframes or args.plot_hardness:
-            raise ConfigError("--robot", "robot", "--video/--keyframes/--plot-hardness are for omx so far")
+        if args.keyframes or args.plot_hardness:
+            raise ConfigError("--robot", "robot", "--keyframes and --plot-hardness are for omx (the "
+                              "unimanual objects); alpha has --video")
         args.task = args.task or "put_cup_ball"
         args.max_s = args.max_s or 25.0
         return teleop_bimanual.run(args)

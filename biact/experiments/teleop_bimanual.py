@@ -5,6 +5,7 @@ torque), then the success per stage, and writes the results as JSON with --json.
 
     biact sim teleop --robot alpha --task put_cup_ball --episodes 20
     biact sim teleop --robot alpha --task all --episodes 20 --json results.json
+    biact sim teleop --robot alpha --task open_cap --video open_cap.mp4 --camera side
 """
 
 from __future__ import annotations
@@ -64,25 +65,32 @@ def forces(physics: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def run_task(
-    task: str, episodes: int, seed: int, max_s: float, robot_config: str | None, on_episode: Any
-) -> list[BimanualResult]:
+def run_task(task: str, episodes: int, seed: int, max_s: float, robot_config: str | None, on_episode: Any,
+             video: Any = None, camera: str = "side", fps: int = 30) -> list[BimanualResult]:
+    """All episodes of one task; `video`: a biact.experiments.teleop._Video that every episode's frames of
+    `camera` go to (None: nothing rendered)."""
     from biact.experiments.sim_session import SimSession, sim_rig_config
+    from biact.experiments.teleop import _Frames
 
     session = SimSession(sim_rig_config("alpha", task, pace="realtime"), robot=robot_config)
+    frames = _Frames(session.world, camera, max(1, round(1000 / fps))) if video is not None else None
     results = []
     try:
         for i in range(episodes):
             s = seed + i
             t0 = time.perf_counter()
-            run = session.teleop_episode(f"{task}_seed{s}", s, max_s=max_s)
+            run = session.teleop_episode(f"{task}_seed{s}", s, max_s=max_s, record=frames is not None,
+                                         render=frames, frame_every=frames.every if frames else 0)
+            if frames is not None:
+                video.write(run.data.frames.get(camera, []), f"{task} seed {s}")
             stages = {k: v for k, v in run.stages.items() if k != "failed"}
-            r = BimanualResult(
-                task, s, stages, run.success, run.failure, run.sim_s, time.perf_counter() - t0, run.physics
-            )
+            r = BimanualResult(task, s, stages, run.success, run.failure, run.sim_s, time.perf_counter() - t0,
+                               run.physics)
             results.append(r)
             on_episode(r)
     finally:
+        if frames is not None:
+            frames.close()
         session.close()
     return results
 
@@ -147,12 +155,18 @@ def run(args: argparse.Namespace) -> int:
         )
         bar.update(1)
 
+    from biact.experiments.teleop import _Video
+
+    writer = _Video(args.video, args.fps) if args.video else None
     t0 = time.perf_counter()
     try:
         for task in tasks:
-            results.extend(run_task(task, args.episodes, args.seed, args.max_s, args.config, on_episode))
+            results.extend(run_task(task, args.episodes, args.seed, args.max_s, args.config, on_episode,
+                                    writer, args.camera, args.fps))
     finally:
         bar.close()
+        if writer is not None:
+            writer.close()
     print()
     print(summary(results))
     print(f"\n{sum(r.sim_s for r in results):.1f} s simulated in {time.perf_counter() - t0:.1f} s")
@@ -160,4 +174,6 @@ def run(args: argparse.Namespace) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps([asdict(r) for r in results], indent=1, default=str))
         print(f"results: {args.json}")
+    if args.video:
+        print(f"video: {args.video}")
     return 0

@@ -29,7 +29,9 @@ def test_alpha_ik_puts_the_grip_centre_where_asked() -> None:
         kin = AlphaKinematics(tuple(scene.follower_base[pair]))
         site = m.site(f"{pair}_follower_grip_center").id
         for _ in range(100):
-            p = kin.to_world(np.array([rng.uniform(0.12, 0.3), rng.uniform(-0.15, 0.15), rng.uniform(0.02, 0.15)]))
+            p = kin.to_world(
+                np.array([rng.uniform(0.12, 0.3), rng.uniform(-0.15, 0.15), rng.uniform(0.02, 0.15)])
+            )
             pitch, roll = rng.uniform(0.5, np.pi / 2), rng.uniform(-1.5, 1.5)
             q = kin.ik(p, pitch, roll)
             if q is None:
@@ -88,8 +90,9 @@ def test_put_cup_ball_scripted_success_and_a_dropped_ball() -> None:
         t, d = session.task, session.world.data
         assert np.hypot(*(t.ball.com(d)[:2] - t.cup.pos(d)[:2])) < 0.018
         # planted failure: the right hand lets the ball go while the cup is carried
-        drop = session.teleop_episode("drop", 4, max_s=25,
-                                      after_reset=_edit("carry_cup", "right", Move(grip="release", width=0.05)))
+        drop = session.teleop_episode(
+            "drop", 4, max_s=25, after_reset=_edit("carry_cup", "right", Move(grip="release", width=0.05))
+        )
         assert drop.stages["pick"] and not drop.stages["place_move"] and drop.stages["failed"]
         assert drop.failure == "dropped the ball"
     finally:
@@ -137,7 +140,9 @@ def test_open_cap_handover_keeps_the_bottle_and_a_cap_never_turned_is_not_open()
         assert ok.physics["cap.peak_torque_nm"] > 0.03  # the thread resisted, the left hand held against it
         assert ok.physics["bottle_left.held_s"] > 4.0
         # planted failure: the right hand grips the cap but never turns it
-        stuck = session.teleop_episode("stuck", 7, max_s=30, after_reset=_edit("turn_", "right", Move(grip="hold")))
+        stuck = session.teleop_episode(
+            "stuck", 7, max_s=30, after_reset=_edit("turn_", "right", Move(grip="hold"))
+        )
         assert stuck.stages["grasp"] and stuck.stages["handover"]
         assert not stuck.stages["open"] and not stuck.stages["failed"]
         assert stuck.physics["cap.angle_rad"] < 0.3
