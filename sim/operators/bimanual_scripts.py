@@ -100,6 +100,7 @@ def put_cup_ball(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[S
 
 
 EGG_GRASP_THRESHOLD = 0.08  # N*m felt: the egg is in hand (about 2 N per finger)
+EGG_GRASP_ABOVE = 0.004  # m above the egg's centre
 EGG_CLOSE_SPEED = 0.5  # of the usual closing speed
 EGG_HOLD_LIMIT = 0.45  # N*m: the most the hand lets itself squeeze an egg (about 11 N per finger)
 
@@ -114,7 +115,8 @@ def egg_handling(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[S
     for side, sign in (("left", 1.0), ("right", -1.0)):
         egg, seat = obs[f"egg_{side}"], obs[f"seat_{side}"]
         pitch = 1.15 + u(-0.06, 0.06)
-        z = egg[2] + half + u(-0.003, 0.003)
+        # a little above its middle: an egg held below its centre of mass tips over between the fingers
+        z = egg[2] + half + EGG_GRASP_ABOVE + u(-0.002, 0.002)
         grasp[side] = Pose(np.array([egg[0], egg[1], z]), pitch)
         above[side] = Pose(grasp[side].p + [0, 0, 0.06 + u(-0.01, 0.01)], pitch)
         lift[side] = Pose(grasp[side].p + [0, 0, 0.05 + u(-0.005, 0.01)], pitch)
@@ -122,7 +124,7 @@ def egg_handling(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[S
         over[side] = Pose(
             np.array([seat[0] + u(-0.004, 0.004), seat[1] + u(-0.004, 0.004), lift[side].p[2]]), 1.1
         )
-        down[side] = Pose(np.array([over[side].p[0], over[side].p[1], sz + 0.009 + u(0, 0.003)]), 1.1)
+        down[side] = Pose(np.array([over[side].p[0], over[side].p[1], sz + EGG_GRASP_ABOVE + 0.005 + u(0, 0.002)]), 1.1)
         away[side] = Pose(down[side].p + [-0.05, sign * 0.06, 0.07], 1.1)
     hold = Move(grip="hold", limit=EGG_HOLD_LIMIT)
 

@@ -129,7 +129,7 @@ class PutCupBallTask(BimanualTask):
             ):
                 s.latch("pick")
             return
-        if -1 in tb:
+        if -1 in tb or (self.stand.body in tb and not ball_held):  # on the table, or back on its stand
             s.fail("dropped the ball")
             return
         if cup_on_table and not cup_held and not in_area:
