@@ -152,3 +152,25 @@ def test_open_cap_handover_keeps_the_bottle_and_a_cap_never_turned_is_not_open()
         assert t.held_by(touch, "left") and -1 not in touch
     finally:
         session.close()
+
+
+def test_both_hands_let_go_when_one_pair_leaves_teleop() -> None:
+    """One arm driver runs both pairs and hosts the two-handed operator: while both pairs teleoperate both
+    leaders feel a hand; a Command that takes one pair to hold makes the person let go with both hands."""
+    from common.messages import Command
+
+    session = _session("put_cup_ball")
+    try:
+        session._start("ep", {"seed": 0, "mode": "teleop"})
+        session.run(max_ticks=400)  # the hands open the grippers and start the approach
+        world, ctrl = session.world, session.world.data.ctrl
+        hands = {p: world._hand_act[f"{p}_leader"] for p in ("left", "right")}
+        assert all(np.abs(ctrl[h]).max() > 1e-3 for h in hands.values())
+        assert [p.mode for p in session.driver.pairs] == ["teleop", "teleop"]
+        session.driver.submit_command(Command(t_ns=session.rig.now_ns(), rig=session.driver.rig, mode="hold",
+                                              arms=["left"], reason="test"))
+        session.run(max_ticks=20)
+        assert [p.mode for p in session.driver.pairs] == ["hold", "teleop"]
+        assert all(np.abs(ctrl[h]).max() == 0.0 for h in hands.values())
+    finally:
+        session.close()
