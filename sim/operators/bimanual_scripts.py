@@ -99,8 +99,12 @@ def put_cup_ball(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[S
     ]
 
 
-EGG_GRASP_THRESHOLD = 0.08  # N*m felt: the egg is in hand (about 2 N per finger)
+EGG_GRASP_THRESHOLD = 0.12  # N*m felt: the egg is in hand (about 3 N per finger)
 EGG_GRASP_ABOVE = 0.004  # m above the egg's centre
+# m between the egg's bottom and its seat when the hand lets go: lower, and the follower (a few mm below its
+# leader under the egg's weight) wedges the egg between the fingers' V-grooves against the seat, a force spike
+# near the break limit; a centimetre's drop into a seat is what a careful person does with an egg cup
+EGG_RELEASE_CLEARANCE = 0.010
 EGG_CLOSE_SPEED = 0.5  # of the usual closing speed
 EGG_HOLD_LIMIT = 0.45  # N*m: the most the hand lets itself squeeze an egg (about 11 N per finger)
 
@@ -124,7 +128,7 @@ def egg_handling(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[S
         over[side] = Pose(
             np.array([seat[0] + u(-0.004, 0.004), seat[1] + u(-0.004, 0.004), lift[side].p[2]]), 1.1
         )
-        down[side] = Pose(np.array([over[side].p[0], over[side].p[1], sz + EGG_GRASP_ABOVE + 0.005 + u(0, 0.002)]), 1.1)
+        down[side] = Pose(np.array([over[side].p[0], over[side].p[1], sz + EGG_GRASP_ABOVE + EGG_RELEASE_CLEARANCE + u(0, 0.002)]), 1.1)
         away[side] = Pose(down[side].p + [-0.05, sign * 0.06, 0.07], 1.1)
     hold = Move(grip="hold", limit=EGG_HOLD_LIMIT)
 
@@ -157,7 +161,7 @@ HOLD_THRESHOLD = 0.25  # N*m: the left hand grips firmly, against the cap's reac
 CAP_THRESHOLD = 0.22  # N*m: the right hand's grip on the cap
 CAP_GRIP = 0.0935  # m above the bottle's bottom: the middle of the cap, the fingertips clear of the neck
 ROLL_FROM, ROLL_TO = 1.3, -1.3  # wrist roll of one stroke: j6 down turns the cap counter-clockwise (off)
-STROKES = 2
+STROKES = 3  # two would do; the third makes up for a stroke whose grip slipped
 
 
 def open_cap(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[Step]:
