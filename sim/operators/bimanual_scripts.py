@@ -128,7 +128,12 @@ def egg_handling(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[S
         over[side] = Pose(
             np.array([seat[0] + u(-0.004, 0.004), seat[1] + u(-0.004, 0.004), lift[side].p[2]]), 1.1
         )
-        down[side] = Pose(np.array([over[side].p[0], over[side].p[1], sz + EGG_GRASP_ABOVE + EGG_RELEASE_CLEARANCE + u(0, 0.002)]), 1.1)
+        down[side] = Pose(
+            np.array(
+                [over[side].p[0], over[side].p[1], sz + EGG_GRASP_ABOVE + EGG_RELEASE_CLEARANCE + u(0, 0.002)]
+            ),
+            1.1,
+        )
         away[side] = Pose(down[side].p + [-0.05, sign * 0.06, 0.07], 1.1)
     hold = Move(grip="hold", limit=EGG_HOLD_LIMIT)
 
