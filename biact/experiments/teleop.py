@@ -46,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None,
                         help="robot controller TOML (default: the robot's own, common/robots/<robot>.toml)")
     parser.add_argument("--max-s", type=float, default=None,
-                        help="sim seconds before an episode is cut off (default 14 on omx, 25 on alpha)")
+                        help="sim seconds before an episode is cut off (default 14 on omx, 40 on alpha)")
     parser.add_argument("--json", type=Path, metavar="PATH",
                         help="alpha: write every episode's result as JSON")
     out = parser.add_mutually_exclusive_group()
@@ -285,7 +285,7 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("--robot", "robot", "--keyframes and --plot-hardness are for omx (the "
                               "unimanual objects); alpha has --video")
         args.task = args.task or "put_cup_ball"
-        args.max_s = args.max_s or 25.0
+        args.max_s = args.max_s or 40.0
         return teleop_bimanual.run(args)
     args.task = args.task or "pick_place"
     args.max_s = args.max_s or 14.0

@@ -134,14 +134,14 @@ def test_open_cap_handover_keeps_the_bottle_and_a_cap_never_turned_is_not_open()
 
     session = _session("open_cap")
     try:
-        ok = session.teleop_episode("ok", 6, max_s=30)
+        ok = session.teleop_episode("ok", 6, max_s=40)
         assert ok.success, (ok.stages, ok.failure)
         assert ok.physics["cap.angle_rad"] >= OFF_ANGLE
         assert ok.physics["cap.peak_torque_nm"] > 0.03  # the thread resisted, the left hand held against it
         assert ok.physics["bottle_left.held_s"] > 4.0
         # planted failure: the right hand grips the cap but never turns it
         stuck = session.teleop_episode(
-            "stuck", 7, max_s=30, after_reset=_edit("turn_", "right", Move(grip="hold"))
+            "stuck", 7, max_s=40, after_reset=_edit("turn_", "right", Move(grip="hold"))
         )
         assert stuck.stages["grasp"] and stuck.stages["handover"]
         assert not stuck.stages["open"] and not stuck.stages["failed"]
