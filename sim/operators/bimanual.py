@@ -24,6 +24,7 @@ task scripts are in sim.operators.bimanual_scripts.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -93,6 +94,9 @@ class Step:
     name: str
     duration: float
     moves: dict[str, Move]
+    # a look before the step: fresh observations (the task's `observe`) -> the moves, as a person glances at
+    # where the thing now is (the cap after the bottle settled in the other hand)
+    look: Callable[[dict[str, np.ndarray]], dict[str, Move]] | None = None
 
 
 @dataclass
@@ -136,13 +140,16 @@ class BimanualOperator:
         self.close_speed = self.params.close_speed
         self.reaction_delay = self.params.reaction_delay
         self._tau = {p: np.zeros(7) for p in pairs}
+        self.observe: Callable[[], dict[str, np.ndarray]] | None = None  # the person's eyes (set per episode)
 
     # -- planning ------------------------------------------------------------------------------------------
     def plan(self, steps: list[Step], start_q: dict[str, np.ndarray], rng: np.random.Generator) -> None:
         """Take a script (sim.operators.bimanual_scripts) and the leaders' start poses; jitter the timing."""
         p = self.params
         j = p.timing_jitter
-        self.steps = [Step(s.name, s.duration * float(rng.uniform(1 - j, 1 + j)), s.moves) for s in steps]
+        self.steps = [
+            Step(s.name, s.duration * float(rng.uniform(1 - j, 1 + j)), dict(s.moves), s.look) for s in steps
+        ]
         self.close_speed = p.close_speed * float(rng.uniform(0.85, 1.15))
         self.reaction_delay = p.reaction_delay * float(rng.uniform(0.7, 1.3))
         self.hands = {}
@@ -160,6 +167,9 @@ class BimanualOperator:
     def _enter(self, i: int) -> None:
         if i >= len(self.steps):
             return
+        step = self.steps[i]
+        if step.look is not None and self.observe is not None:
+            step.moves.update(step.look(self.observe()))
         for pair, h in self.hands.items():
             h.pose = h.target.copy()
             mv = self.steps[i].moves.get(pair)

@@ -171,6 +171,7 @@ STROKES = 3  # two would do; the third makes up for a stroke whose grip slipped
 
 def open_cap(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[Step]:
     from sim.tasks.bimanual import BOTTLE, CAP
+    from sim.tasks.open_cap import NECK_TOP
 
     u = lambda a, b: float(rng.uniform(a, b))  # noqa: E731
     bottle = obs["bottle"]
@@ -185,10 +186,17 @@ def open_cap(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[Step]
     r_out = Pose(np.array([hx - 0.02, hy - 0.07, zb + 0.13]), 1.3)
     cz = zb + CAP_GRIP
     r_over_cap = Pose(np.array([hx, hy, cz + 0.035]), np.pi / 2, ROLL_FROM)
-    r_cap = Pose(np.array([hx, hy, cz]), np.pi / 2, ROLL_FROM)
-    r_turned = Pose(np.array([hx, hy, cz]), np.pi / 2, ROLL_TO)
-    r_lifted = Pose(np.array([hx, hy, cz + 0.02]), np.pi / 2, ROLL_TO)
-    r_back = Pose(np.array([hx, hy, cz + 0.02]), np.pi / 2, ROLL_FROM)
+
+    def cap_poses(o: dict[str, np.ndarray]) -> dict[str, Pose]:
+        """Where the cap is now (the bottle sits in the left hand where the handover left it)."""
+        c = o["cap"] + [0.0, 0.0, CAP_GRIP - NECK_TOP]
+        return {
+            "cap": Pose(c.copy(), np.pi / 2, ROLL_FROM),
+            "turned": Pose(c.copy(), np.pi / 2, ROLL_TO),
+            "lifted": Pose(c + [0, 0, 0.02], np.pi / 2, ROLL_TO),
+            "back": Pose(c + [0, 0, 0.02], np.pi / 2, ROLL_FROM),
+        }
+
     r_done = Pose(np.array([hx - 0.03, hy - 0.08, cz + 0.06]), 1.2)
     lp = 0.7 + u(-0.05, 0.05)
     l_grasp = Pose(np.array([hx, hy, zb + BOTTLE_GRASP_LEFT + u(-0.002, 0.002)]), lp)
@@ -225,18 +233,41 @@ def open_cap(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[Step]
         Step("over_cap", 1.0, {"left": hold_l, "right": Move(r_over_cap, "open", cw)}),
     ]
     for k in range(STROKES):
+        # each stroke looks at the cap first: its moves are made from where the cap is at that moment
         steps += [
-            Step(f"down_{k}", 0.6, {"left": hold_l, "right": Move(r_cap, "open", cw)}),
+            Step(
+                f"down_{k}",
+                0.6,
+                {"left": hold_l},
+                look=lambda o: {"right": Move(cap_poses(o)["cap"], "open", cw)},
+            ),
             Step(
                 f"grip_cap_{k}", 0.0, {"left": hold_l, "right": Move(grip="close", threshold=CAP_THRESHOLD)}
             ),
             Step(f"settle_cap_{k}", 0.2, {"left": hold_l, "right": hold_r}),
-            Step(f"turn_{k}", 1.6, {"left": hold_l, "right": Move(r_turned, "hold")}),
+            Step(
+                f"turn_{k}",
+                1.6,
+                {"left": hold_l},
+                look=lambda o: {"right": Move(cap_poses(o)["turned"], "hold")},
+            ),
             Step(f"let_go_{k}", 0.4, {"left": hold_l, "right": Move(grip="release", width=cw)}),
-            Step(f"up_{k}", 0.4, {"left": hold_l, "right": Move(r_lifted, "open", cw)}),
+            Step(
+                f"up_{k}",
+                0.4,
+                {"left": hold_l},
+                look=lambda o: {"right": Move(cap_poses(o)["lifted"], "open", cw)},
+            ),
         ]
         if k + 1 < STROKES:
-            steps.append(Step(f"back_{k}", 0.8, {"left": hold_l, "right": Move(r_back, "open", cw)}))
+            steps.append(
+                Step(
+                    f"back_{k}",
+                    0.8,
+                    {"left": hold_l},
+                    look=lambda o: {"right": Move(cap_poses(o)["back"], "open", cw)},
+                )
+            )
     steps.append(Step("right_done", 0.8, {"left": hold_l, "right": Move(r_done, "open", cw)}))
     return steps
 

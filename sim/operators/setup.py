@@ -144,6 +144,7 @@ def reset_episode(s: SimWorldSetup, seed: int) -> EpisodeSetup:
         from sim.operators.bimanual_scripts import SCRIPTS
 
         rng = np.random.default_rng(seed + 7919)
+        op.observe = lambda: task.observe(world)
         op.plan(SCRIPTS[task.name](task.observe(world), rng),
                 {p: world.joint_positions(f"{p}_leader") for p in op.pairs}, rng)
         return EpisodeSetup(seed=seed, object_start=None, planned_s=op.duration)

@@ -129,7 +129,8 @@ class OpenCapTask(BimanualTask):
         return float(world.data.qpos[self.cap_q])
 
     def observe(self, world: Any) -> dict[str, np.ndarray]:
-        return {"bottle": self.bottle.pos(world.data).copy()}
+        d = world.data
+        return {"bottle": self.bottle.pos(d).copy(), "cap": d.xpos[self.cap_body].copy()}
 
     def score(self, world: Any, s: Stages) -> None:
         d = world.data

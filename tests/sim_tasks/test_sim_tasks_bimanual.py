@@ -76,6 +76,7 @@ def _edit(name: str, pair: str, move: Move):  # noqa: ANN202
         for step in session.sim.setup.operator.steps:
             if step.name.startswith(name):
                 step.moves[pair] = move
+                step.look = None  # the person does what the test says, whatever they see
 
     return hook
 
