@@ -140,14 +140,16 @@ def reset_episode(s: SimWorldSetup, seed: int) -> EpisodeSetup:
         return EpisodeSetup(seed=seed, object_start=None, planned_s=0.0)
     task.reset(world, seed)
     planned = 0.0
-    if op is not None and hasattr(op, "step_pairs"):
-        from sim.operators.bimanual_scripts import SCRIPTS
+    if hasattr(task, "observe"):  # a bimanual task: its start is in task.start
+        if op is not None:
+            from sim.operators.bimanual_scripts import SCRIPTS
 
-        rng = np.random.default_rng(seed + 7919)
-        op.observe = lambda: task.observe(world)
-        op.plan(SCRIPTS[task.name](task.observe(world), rng),
-                {p: world.joint_positions(f"{p}_leader") for p in op.pairs}, rng)
-        return EpisodeSetup(seed=seed, object_start=None, planned_s=op.duration)
+            rng = np.random.default_rng(seed + 7919)
+            op.observe = lambda: task.observe(world)
+            op.plan(SCRIPTS[task.name](task.observe(world), rng),
+                    {p: world.joint_positions(f"{p}_leader") for p in op.pairs}, rng)
+            planned = op.duration
+        return EpisodeSetup(seed=seed, object_start=None, planned_s=planned)
     if op is not None:
         rng = np.random.default_rng(seed + 7919)
         op.plan(task.object_position(world), task.object_yaw(world), task.place_center,

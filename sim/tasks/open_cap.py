@@ -35,6 +35,7 @@ CAP_HEIGHT = 0.018
 THREAD_FRICTION = 0.06  # N*m: a cap whose seal is broken turns against a few hundredths of a N*m
 OFF_ANGLE = np.pi  # rad: half a turn and the thread is off
 KNOCKED_OVER = 0.9  # rad of tilt
+_THREAD_ROWS = (int(mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF), int(mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT))
 
 
 class OpenCapTask(BimanualTask):
@@ -110,7 +111,10 @@ class OpenCapTask(BimanualTask):
     def _watch_cap(self, world: Any) -> None:
         """The torque the thread resisted with (friction and the closed stop), every tick."""
         d = world.data
-        tq = abs(float(d.qfrc_constraint[self.cap_dof]))
+        # the thread's own constraint row (the dof's friction loss, or the closed stop): qfrc_constraint would
+        # add the fingers' contact torque on the cap, which balances it
+        rows = (d.efc_id[: d.nefc] == self.cap_dof) & np.isin(d.efc_type[: d.nefc], _THREAD_ROWS)
+        tq = float(np.abs(d.efc_force[: d.nefc][rows]).max()) if rows.any() else 0.0
         if tq > self.peak_cap_torque:
             self.peak_cap_torque = tq
         a = float(d.qpos[self.cap_q])
