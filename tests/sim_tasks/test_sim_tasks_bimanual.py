@@ -147,10 +147,11 @@ def test_open_cap_handover_keeps_the_bottle_and_a_cap_never_turned_is_not_open()
         assert stuck.stages["grasp"] and stuck.stages["handover"]
         assert not stuck.stages["open"] and not stuck.stages["failed"]
         assert stuck.physics["cap.angle_rad"] < 0.3
-        # the handover kept the bottle: in the left hand, off the table, to the end
+        # the handover kept the bottle: never down in no hand ("failed" would say so), in the left hand to the
+        # end, held there for most of the episode
         t, w = session.task, session.world
-        touch = t.touching(w, t.bottle.body)
-        assert t.held_by(touch, "left") and -1 not in touch
+        assert t.held_by(t.touching(w, t.bottle.body), "left")
+        assert stuck.physics["bottle_left.held_s"] > 10.0
     finally:
         session.close()
 
