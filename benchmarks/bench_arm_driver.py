@@ -145,6 +145,9 @@ def work_per_tick(ticks: int, tmp: Path, robot: str = "omx",
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each loop run (default 10 s)")
+    parser.add_argument("--robot", default="all", choices=["all", "omx", "alpha"],
+                        help="which rigs beside the bare loop: the OMX ones (one and two pairs), the "
+                             "ALPHA-alpha pair set (2 x 7 motors, model-based compensation), or all")
 
 
 def _sum_stats(parts: list[dict[str, float]]) -> dict[str, float]:
@@ -171,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     bare_parts: list[dict[str, float]] = []
     results = []
     with tempfile.TemporaryDirectory() as tmp:
-        for label, robot, arms in RIGS:
+        for label, robot, arms in [r for r in RIGS if args.robot in ("all", r[1])]:
             work = work_per_tick(2000, Path(tmp), robot, arms)
             bare_parts.append(bare_loop(quarter))
             drv, pub = driver_loop(args.seconds, endpoint, Path(tmp), robot, arms)
