@@ -35,6 +35,7 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec(("train",), "policy_server.train", "train Bi-ACT or a baseline on recorded episodes"),
     CommandSpec(("serve",), "policy_server.server", "policy server: streams time-stamped action chunks over Zenoh"),
     CommandSpec(("eval",), "biact.experiments.evaluate", "run a checkpoint autonomously in sim and score success by stage"),
+    CommandSpec(("experiment", "unimanual"), "biact.experiments.unimanual.cli", "the paper's unimanual table: record 50 demos, train lstm/biact-noforce/biact, test on nine objects"),
     CommandSpec(("up",), "deploy.launcher", "start a host's services (or the loopback sim deployment) as child processes"),
     CommandSpec(("deploy", "units"), "deploy.units", "write systemd units for one host of a deployment file"),
     CommandSpec(("bench", "codec"), "benchmarks.bench_codec", "encode+decode time and wire bytes per message type"),
@@ -52,4 +53,5 @@ GROUP_HELP = {
     "sim": "simulation tools: teleop, collection to MCAP, identification, DYNAMIXEL emulator",
     "deploy": "deployment files: systemd units",
     "bench": "benchmarks that print figures (never tests)",
+    "experiment": "the paper's experiments in sim",
 }

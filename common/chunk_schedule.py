@@ -22,6 +22,10 @@ from typing import Protocol
 
 from common.errors import ConfigError
 
+# The arm-driver modes whose leader reference comes from chunks: the modes a policy drives, in which a
+# lockstep world waits for chunks and a recurrent policy's memory starts afresh when a rig enters one.
+CHUNK_MODES = ("autonomous", "replay")
+
 
 class Planned(Protocol):
     """What the rule needs to know of the newest chunk: the observation it answered and its time table."""

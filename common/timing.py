@@ -9,3 +9,4 @@ TICK_S = TICK_NS * 1e-9
 TICK_HZ = 1e9 / TICK_NS
 ROW_NS = 10_000_000  # one row of an action chunk, one step of the policy, one recorded data sample: 100 Hz
 TICKS_PER_ROW = ROW_NS // TICK_NS
+ROW_S = ROW_NS * 1e-9

@@ -75,6 +75,10 @@ def save_checkpoint(folder: Path, policy: torch.nn.Module, *, training: dict[str
         "variant": cfg.variant,
         "fields": list(cfg.out_fields),
         "exec_mode": get_variant(cfg.variant).exec_mode,
+        # how its chunks are meant to be executed (policy_server.variants.Execution): eval and serve default
+        # to it; a recurrent model must be stepped at the rate it was trained at
+        "execution": get_variant(cfg.variant).execution.to_dict(),
+        "recurrent": get_variant(cfg.variant).recurrent,
         "policy": cfg.to_dict(),
         "robot": {
             "arms": cfg.arms,

@@ -25,6 +25,9 @@ from common.timing import ROW_NS
 from policy_server.variants import VARIANTS, get_variant
 
 PRESETS = ("paper", "tiny")
+# Rows of a recurrent model's chunk: its one-step prediction held for 50 ms, so a late answer in a live
+# deployment leaves the arm on the last command instead of a cut-off; re-planned every row in steady state.
+RECURRENT_CUSHION_ROWS = 5
 LR_SCHEDULES = ("constant", "cosine")
 BACKBONES = ("resnet18",)
 
@@ -59,6 +62,8 @@ class BiActConfig:
     pretrained_backbone: bool = True  # ImageNet weights when torchvision and its cached weights exist
     lstm_hidden: int = 512  # lstm variant only
     lstm_layers: int = 2  # lstm variant only
+    lstm_keypoints: int = 32  # lstm variant only: spatial-softmax keypoints per camera
+    seq_len: int = 100  # recurrent variants: steps per truncated-BPTT window (the state is carried across)
 
     # --- training ---
     kl_weight: float = 10.0
@@ -102,6 +107,8 @@ class BiActConfig:
             "batch_size",
             "lstm_hidden",
             "lstm_layers",
+            "lstm_keypoints",
+            "seq_len",
             "dt_ns",
         ):
             if int(getattr(self, name)) < 1:
@@ -163,6 +170,8 @@ class BiActConfig:
             pretrained_backbone=False,
             lstm_hidden=128,
             lstm_layers=1,
+            lstm_keypoints=16,
+            seq_len=50,
             kl_weight=10.0,
             # 1e-3 after a 50-step linear warmup, then cosine decay to 1e-4. Without the warmup this
             # post-norm transformer is wrecked by its first full-size Adam steps (measured on 10 recorded
@@ -186,6 +195,9 @@ class BiActConfig:
     def from_preset(cls, preset: str, **overrides: Any) -> BiActConfig:
         if preset not in PRESETS:
             raise ValueError(f"preset={preset!r}: allowed {', '.join(PRESETS)}")
+        if get_variant(overrides.get("variant", "biact")).recurrent:
+            # a recurrent model answers one step; its chunk is that row and a short hold (modeling_lstm)
+            overrides.setdefault("chunk_size", RECURRENT_CUSHION_ROWS)
         return getattr(cls, preset)(**overrides)
 
     # --- robot-derived quantities ---

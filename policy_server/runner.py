@@ -6,6 +6,11 @@ demo).
     chunk.ref["main"]  # float32 [k, 3, J]: leader pos, vel, tau at t0_ns + i * dt_ns (zeros outside fields)
 
 The Zenoh server wraps the same object, so what sim evaluation runs is exactly what is served.
+
+A recurrent checkpoint (the `lstm` variant) keeps a hidden state per stream (the server's streams are its
+rigs): `predict_batch(obs, streams=[...])` steps each stream's state once and `reset(stream)` starts it from
+zeros (policy_server.recurrent says when). Its steps run eagerly in fp32 (one small LSTM step; the engines'
+graph capture and compilation are for stateless chunk models).
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -62,6 +68,8 @@ class PolicyRunner:
         self.model_id = model_id(self.meta)
         self.engine = InferenceEngine(self.policy, device, mode)
         self.fields = list(self.cfg.out_fields)
+        self.recurrent = bool(getattr(self.policy, "recurrent", False))
+        self._hidden: dict[str, tuple[Any, Any]] = {}  # stream -> (h, c), recurrent checkpoints only
         self.joints = {a: self.cfg.joints_of(a) for a in self.cfg.arms}
         n_j = {a: len(v) for a, v in self.joints.items()}
         self._slices: dict[str, slice] = {}
@@ -92,15 +100,25 @@ class PolicyRunner:
         """The reason obs would be rejected, or None."""
         return check(obs, self.cfg)
 
-    def predict(self, obs: Observation) -> PolicyChunk:
+    def predict(self, obs: Observation, stream: str = "default") -> PolicyChunk:
         """One observation -> one chunk. Raises ObservationError if obs does not match the checkpoint."""
-        return self.predict_batch([obs])[0]
+        return self.predict_batch([obs], streams=[stream])[0]
+
+    def reset(self, stream: str | None = None) -> None:
+        """A recurrent checkpoint's next step of `stream` (None: of every stream) starts from zeros."""
+        if stream is None:
+            self._hidden.clear()
+        else:
+            self._hidden.pop(stream, None)
 
     def predict_batch(
-        self, observations: Sequence[Observation], *, checked: bool = False
+        self, observations: Sequence[Observation], *, checked: bool = False,
+        streams: Sequence[str] | None = None,
     ) -> list[PolicyChunk]:
         """Several observations (e.g. of several rigs) in one forward. checked=True: the caller has just
-        run check() on each (the server does, to reject rigs one by one) and the check is not repeated."""
+        run check() on each (the server does, to reject rigs one by one) and the check is not repeated.
+        streams: whose hidden state each observation steps (recurrent checkpoints; one observation per
+        stream), default one "default" stream."""
         for obs in [] if checked else observations:
             reason = check(obs, self.cfg)
             if reason is not None:
@@ -108,7 +126,11 @@ class PolicyRunner:
         state = np.stack([state_vector(o, self.cfg) for o in observations])
         images = np.stack([image_stack(o, self.cfg) for o in observations])
         t = time.perf_counter()
-        actions = self.engine(state, images)  # [B, k, Da]
+        if self.recurrent:
+            keys = list(streams) if streams is not None else ["default"] * len(observations)
+            actions = self._step(state, images, keys)
+        else:
+            actions = self.engine(state, images)  # [B, k, Da]
         dt_s = time.perf_counter() - t
         rows = vector_to_rows(actions, self.fields, len(self.cfg.joints))  # [B, k, 3, J_total]
         out = []
@@ -126,6 +148,28 @@ class PolicyRunner:
                 )
             )
         return out
+
+
+    def _step(self, state: np.ndarray, images: np.ndarray, streams: list[str]) -> np.ndarray:
+        """One recurrent step of each stream -> chunks [B, k, Da] (the step's prediction, held)."""
+        import torch
+
+        if len(set(streams)) != len(streams):
+            raise ValueError(f"streams {streams}: one observation per stream and step")
+        dev = self.engine.device
+        with torch.inference_mode():
+            s = torch.from_numpy(np.ascontiguousarray(state, dtype=np.float32)).to(dev)
+            im = torch.from_numpy(np.ascontiguousarray(images, dtype=np.uint8)).to(dev)
+            hidden = None
+            if any(k in self._hidden for k in streams):
+                zero = self.policy.zero_state(1, dev)
+                hs = [self._hidden.get(k, zero) for k in streams]
+                hidden = (torch.cat([h for h, _ in hs], dim=1), torch.cat([c for _, c in hs], dim=1))
+            a, (h, c) = self.policy.predict_step(s, im, hidden)
+            for i, k in enumerate(streams):
+                self._hidden[k] = (h[:, i:i + 1].clone(), c[:, i:i + 1].clone())
+            k_rows = self.cfg.chunk_size
+            return a[:, None, :].expand(-1, k_rows, -1).float().cpu().numpy()
 
 
 __all__ = ["ArmObservation", "Observation", "ObservationError", "PolicyChunk", "PolicyRunner"]

@@ -9,13 +9,18 @@ serve.toml:
     rigs = ["omx"]
     device = "cuda"            # optional: auto | cpu | cuda
     mode = "auto"              # optional inference mode: auto | eager | bf16 | graph | compile
-    replan_s = 0.1             # optional: a new chunk at least this often (rig time; common.chunk_schedule)
+    replan_s = 0.1             # optional: a new chunk at least this often (rig time; common.chunk_schedule);
+                               #   default: the checkpoint's recommendation (its config.json "execution")
     threshold = 0.5            # optional: ...or when fewer than threshold * k rows are left
     lockstep = []              # optional: rigs whose sim world waits for chunks (deployment pace "lockstep")
     max_rate_hz = 0.0          # optional cap (0: as fast as the model allows)
     [transport]                # common.transport.TransportConfig
     mode = "peer"
     connect = ["tcp/127.0.0.1:7447"]
+
+A recurrent checkpoint (`lstm`) is stepped once per chunk, so its schedule must re-plan every step it was
+trained at (replan_s = 0.01): a deployment whose [rigs.<rig>.chunks] table says otherwise is refused with the
+field to change, because the lockstep world reads the same table.
 
 The logic lives in policy_server.serving; the model in policy_server.runner. Python entry point:
 `serve(ServeConfig(...), stop_event)`.
@@ -46,8 +51,8 @@ class ServeConfig:
     rigs: list[str]
     device: str = "auto"
     mode: str = "auto"
-    replan_s: float = 0.1
-    threshold: float = 0.5
+    replan_s: float | None = None  # None: the checkpoint's recommended schedule
+    threshold: float | None = None
     lockstep: list[str] = field(default_factory=list)
     max_rate_hz: float = 0.0
     max_frame_age_ms: float = 250.0
@@ -57,6 +62,7 @@ class ServeConfig:
     # halting answers the next observation without a cold wake-up. -1 (None here): leave the kernel's default.
     wake_latency_us: int | None = 0
     transport: TransportConfig = field(default_factory=TransportConfig)
+    schedule_source: str = "--replan-s"  # where an explicit schedule came from (named in errors)
 
     def __post_init__(self) -> None:
         from common.names import check_name
@@ -68,7 +74,7 @@ class ServeConfig:
             check_name(r, "rig")
         if self.mode not in MODES:
             raise ValueError(f"mode: {self.mode!r} is not one of {', '.join(MODES)}")
-        ChunkSchedule(self.replan_s, self.threshold)  # raises ValueError naming a bad value
+        ChunkSchedule(self.replan_s or 0.1, self.threshold or 0.5)  # raises ValueError naming a bad value
         unknown = [r for r in self.lockstep if r not in self.rigs]
         if unknown:
             raise ValueError(f"lockstep: rigs {unknown} are not served (rigs: {self.rigs})")
@@ -76,9 +82,20 @@ class ServeConfig:
             self.wake_latency_us = None  # -1 (the only way a TOML file or a flag can say none): do not hold
 
 
-    @property
-    def schedule(self) -> ChunkSchedule:
-        return ChunkSchedule(replan_s=self.replan_s, threshold=self.threshold)
+    def schedule_for(self, meta: dict[str, Any]) -> ChunkSchedule:
+        """The chunk schedule to serve a checkpoint (its config.json `meta`) with: the explicit one, else the
+        checkpoint's recommendation. A recurrent checkpoint must re-plan at the step it was trained at."""
+        rec = meta.get("execution") or {}
+        sched = ChunkSchedule(
+            replan_s=self.replan_s if self.replan_s is not None else float(rec.get("replan_s", 0.1)),
+            threshold=self.threshold if self.threshold is not None else float(rec.get("threshold", 0.5)))
+        step_s = int(meta.get("robot", {}).get("dt_ns", 0)) * 1e-9
+        if meta.get("recurrent") and abs(sched.replan_s - step_s) > 1e-9:
+            raise ConfigError(self.schedule_source, "replan_s",
+                              f"{sched.replan_s:g} s: the recurrent {meta.get('variant')} checkpoint "
+                              f"{self.checkpoint} is stepped once per chunk and was trained at one step per "
+                              f"{step_s:g} s", f"{step_s:g}")
+        return sched
 
 
 def _device(name: str) -> str:
@@ -115,6 +132,9 @@ def serve(cfg: ServeConfig, stop: threading.Event, ready: threading.Event | None
             # a small machine also runs the arm driver's 1 kHz loop: leave it a core (--threads overrides)
             torch.set_num_threads(1)
             log.info("CPU inference on 1 thread (this machine has %d cores)", os.cpu_count())
+    from policy_server.checkpoint import read_config
+
+    schedule = cfg.schedule_for(read_config(cfg.checkpoint))  # before the warm-up: a bad table fails fast
     runner = PolicyRunner(
         cfg.checkpoint,
         device=device,
@@ -126,7 +146,7 @@ def serve(cfg: ServeConfig, stop: threading.Event, ready: threading.Event | None
             runner,
             session,
             list(cfg.rigs),
-            schedule=cfg.schedule,
+            schedule=schedule,
             lockstep=cfg.lockstep,
             max_rate_hz=cfg.max_rate_hz,
             max_frame_age_ms=cfg.max_frame_age_ms,
@@ -148,8 +168,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", help="auto, cpu, cuda (default auto)")
     p.add_argument("--mode", help="inference mode: auto, eager, bf16, graph, compile (default auto)")
     p.add_argument("--replan-s", type=float,
-                   help="a new chunk at least this often, in rig time (default 0.1; common.chunk_schedule)")
-    p.add_argument("--threshold", type=float, help="...or when rows left < threshold * k (default 0.5)")
+                   help="a new chunk at least this often, in rig time (default: the checkpoint's "
+                        "recommendation, 0.1 for Bi-ACT, 0.01 for the recurrent lstm; common.chunk_schedule)")
+    p.add_argument("--threshold", type=float,
+                   help="...or when rows left < threshold * k (default: the checkpoint's, 0.5)")
     p.add_argument("--lockstep", action="store_true",
                    help="the rigs' sim worlds wait for chunks (pace lockstep): answer the instant they pause")
     p.add_argument("--max-rate-hz", type=float, help="cap on inferences per second per rig (default none)")
@@ -219,6 +241,7 @@ def from_deployment(raw: dict[str, Any], file: str) -> ServeConfig:
     if schedules:
         sched = next(iter(schedules.values()))
         kw["replan_s"], kw["threshold"] = sched.replan_s, sched.threshold
+        kw["schedule_source"] = f"{file}: rigs.{next(iter(schedules))}.chunks"
     kw["lockstep"] = [r for r in schedules if rigs_raw[r].get("pace") == "lockstep"]
     try:
         return ServeConfig(checkpoint=Path(pol["checkpoint"]), transport=transport,

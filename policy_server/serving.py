@@ -14,6 +14,11 @@ Numbered steps of one pass of `PolicyServer.step()` (the loop thread; Zenoh call
  5. publish one ActionChunk per arm, stamped obs_t_ns = the observation time and t0_ns = obs_t_ns + dt, the
     time row 0 was trained to apply at (samples.py). Latency is not folded into the stamp: the arm driver
     knows its own clock and skips rows whose time has passed, so a late chunk is still correct, just shorter.
+
+A recurrent checkpoint (the `lstm` variant) keeps one hidden state per rig in the runner, stepped once per
+answered observation; the server also listens to each rig's episode events and commands, and starts that
+rig's state from zeros at an episode start, when the rig enters a chunk mode, or when its clock goes back or
+jumps (policy_server.recurrent, the rule the in-process evaluator applies too).
 """
 
 from __future__ import annotations
@@ -31,9 +36,10 @@ import numpy as np
 
 from common import keys
 from common.chunk_schedule import ChunkSchedule, PlannedChunk
-from common.messages import ActionChunk, CameraFrame, JointStateBlock, Status
+from common.messages import ActionChunk, CameraFrame, Command, EpisodeEvent, JointStateBlock, Status
 from common.transport import TypedPublisher, TypedSubscriber, declare_status, declare_token
 from policy_server.observation import ASPECT_TOLERANCE, Observation
+from policy_server.recurrent import EpisodeBoundaries
 from policy_server.runner import PolicyChunk, PolicyRunner
 from policy_server.window import ObservationWindow, Snapshot, assemble
 
@@ -123,6 +129,7 @@ class RigState:
     infer_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # predict incl. preprocessing
     model_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # the network's forward alone
     e2e_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # state arrival -> chunk published
+    boundaries: EpisodeBoundaries | None = None  # recurrent checkpoints: when the rig's state starts afresh
 
     def reject(self, reason: str) -> None:
         self.counters["obs_rejected"] += 1
@@ -184,6 +191,14 @@ class PolicyServer:
                     )
                 )
             self._entities.append(declare_status(session, keys.status(r, SERVICE), self._status_fn(rs)))
+        if runner.recurrent:
+            for r, rs in self.rigs.items():
+                rs.boundaries = EpisodeBoundaries(self.cfg.dt_ns)
+                b = rs.boundaries
+                self._entities.append(TypedSubscriber(session, keys.episode(r), EpisodeEvent,
+                                                      on_message=lambda m, k, b=b: b.note_event(m)))
+                self._entities.append(TypedSubscriber(session, keys.cmd(r), Command,
+                                                      on_message=lambda m, k, b=b: b.note_command(m)))
         self._subs = [e for e in self._entities if isinstance(e, TypedSubscriber)]
         self._tokens: list[Any] = []
         # One decoder per camera stream, up to the core count: the cameras of one observation arrive
@@ -235,6 +250,8 @@ class PolicyServer:
     def _status_fn(self, rs: RigState):
         def fn() -> Status:
             c = dict(rs.counters)
+            if rs.boundaries is not None:
+                c.update(rs.boundaries.counters)
             for sub in self._subs:
                 if f"/{rs.rig}/" in sub.key:
                     c["invalid"] = c.get("invalid", 0) + sub.counters["invalid"]
@@ -382,9 +399,16 @@ class PolicyServer:
             due.append((rs, obs, arrival))
         if not due:
             return 0
+        for rs, obs, _ in due:
+            if rs.boundaries is not None:
+                why = rs.boundaries.before_step(obs.t_ns)
+                if why is not None:
+                    self.runner.reset(rs.rig)
+                    log.info("rig %s: recurrent state starts afresh (%s)", rs.rig, why)
         t = time.perf_counter()
         try:
-            chunks = self.runner.predict_batch([o for _, o, _ in due], checked=True)
+            chunks = self.runner.predict_batch([o for _, o, _ in due], checked=True,
+                                               streams=[rs.rig for rs, _, _ in due])
         except Exception as exc:  # noqa: BLE001 - a failing forward is counted and reported, never fatal
             log.exception("inference failed")
             for rs, obs, _ in due:

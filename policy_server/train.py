@@ -268,8 +268,18 @@ def train(cfg: TrainConfig) -> CheckpointPath:
         )
     try:
         pcfg = build_policy_config(cfg, episodes)
-        train_ds = ChunkDataset(train_eps, pcfg, augment=True, seed=cfg.seed + rank)
-        val_ds = ChunkDataset(val_eps, pcfg) if val_eps else None
+        recurrent = get_variant(pcfg.variant).recurrent
+        if recurrent:
+            # whole episodes, streamed for truncated BPTT (policy_server.sequences); validation runs every
+            # validation file once, through its first DABI phase only (the others are the same motion)
+            from policy_server.sequences import SequenceStreams
+
+            train_ds = SequenceStreams(train_eps, pcfg, n_streams=pcfg.batch_size, seed=cfg.seed + rank)
+            val_one = [e for e in val_eps if getattr(e, "phase", 0) == 0] or val_eps
+            val_ds = SequenceStreams(val_one, pcfg, n_streams=len(val_one), seed=0) if val_eps else None
+        else:
+            train_ds = ChunkDataset(train_eps, pcfg, augment=True, seed=cfg.seed + rank)
+            val_ds = ChunkDataset(val_eps, pcfg) if val_eps else None
     except ValueError as exc:
         raise BiactError(f"training data: {exc}") from exc
     log.info(
@@ -285,13 +295,21 @@ def train(cfg: TrainConfig) -> CheckpointPath:
         pcfg.image_size[1],
         pcfg.image_size[0],
     )
-    log.info(
-        "%d training samples from %d episodes, %d validation samples from %d episodes",
-        len(train_ds),
-        len(train_eps),
-        len(val_ds) if val_ds else 0,
-        len(val_eps),
-    )
+    if recurrent:
+        log.info(
+            "%d training steps in %d episodes, as %d streams of %d-step windows (truncated BPTT); "
+            "%d validation episodes",
+            sum(train_ds.lengths), len(train_eps), train_ds.n_streams, pcfg.seq_len,
+            len(val_ds.lengths) if val_ds else 0,
+        )
+    else:
+        log.info(
+            "%d training samples from %d episodes, %d validation samples from %d episodes",
+            len(train_ds),
+            len(train_eps),
+            len(val_ds) if val_ds else 0,
+            len(val_eps),
+        )
 
     # 2. policy, normalization, backbone init
     from policy_server.normalize import compute_stats
@@ -317,14 +335,14 @@ def train(cfg: TrainConfig) -> CheckpointPath:
     # 3. schedule
     bs = pcfg.batch_size
     sampler = DistributedSampler(
-        train_ds,
+        train_ds if not recurrent else range(1),
         num_replicas=world,
         rank=rank,
         shuffle=True,
         seed=cfg.seed,  # type: ignore[arg-type]
         drop_last=False,
     )
-    per_epoch = max(1, math.ceil(len(sampler) / bs))
+    per_epoch = max(1, math.ceil(len(sampler) / bs)) if not recurrent else train_ds.steps_per_epoch()
     total = cfg.steps if cfg.steps is not None else per_epoch * (cfg.epochs if cfg.epochs is not None else 20)
     val_every = cfg.val_every or max(1, total // 10)
     step, best, history = 0, math.inf, []
@@ -344,6 +362,8 @@ def train(cfg: TrainConfig) -> CheckpointPath:
         """Mean validation loss parts ("loss", "l1", "l1_pos" ...) and "pos_err": the mean absolute angle
         error (rad) of the chunks the served policy predicts (z = 0), the figure that decides a grasp."""
         ds = val_ds or train_ds
+        if recurrent:
+            return _evaluate_sequences(policy, ds, device, cfg.max_val_batches, is_cuda)
         policy.eval()
         parts: dict[str, list[float]] = {}
         pos_err: list[float] = []
@@ -396,15 +416,34 @@ def train(cfg: TrainConfig) -> CheckpointPath:
         mininterval=0.1 if tty else 10.0,
     )
     window_t, window_n, last_loss = time.perf_counter(), 0, math.nan
+    def chunk_batches():
+        """(batch, samples) in sampler order, from where a resume left off."""
+        s = step
+        while True:
+            epoch = s // per_epoch
+            sampler.set_epoch(epoch)
+            order = list(sampler)
+            for bi in range(s % per_epoch, per_epoch):
+                idx = order[bi * bs : (bi + 1) * bs]
+                if idx:
+                    yield to_torch(train_ds.batch(idx), device), len(idx)
+            s = (epoch + 1) * per_epoch
+
+    def sequence_batches():
+        """Windows in stream order, each with the hidden state the window before left (zeros where a stream
+        starts an episode: the model resets it). A resume starts its window from zeros."""
+        epoch, first = train_ds.locate(step)
+        while True:
+            for w in train_ds.windows(epoch, first):
+                b = to_torch(train_ds.batch(w), device)
+                if policy.final_state is not None and w.index > 0:
+                    b["h0"], b["c0"] = policy.final_state
+                yield b, int(b["valid"].sum())
+            epoch, first = epoch + 1, 0
+
+    batches = sequence_batches() if recurrent else chunk_batches()
     while step < total:
-        epoch = step // per_epoch
-        sampler.set_epoch(epoch)
-        order = list(sampler)
-        for bi in range(step % per_epoch, per_epoch):
-            idx = order[bi * bs : (bi + 1) * bs]
-            if not idx:
-                break
-            batch = to_torch(train_ds.batch(idx), device)
+        for batch, n_samples in batches:
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=is_cuda):
                 loss, parts = model(batch)
             opt.zero_grad(set_to_none=True)
@@ -416,7 +455,7 @@ def train(cfg: TrainConfig) -> CheckpointPath:
                 torch.nn.utils.clip_grad_norm_(policy.parameters(), pcfg.grad_clip)
             opt.step()
             step += 1
-            window_n += len(idx) * world
+            window_n += n_samples * world
             last_loss = parts["loss"]
             history.append({"step": step, **parts, "lr": base_lrs[0] * lr_f})
             now = time.perf_counter()
@@ -464,6 +503,36 @@ def train(cfg: TrainConfig) -> CheckpointPath:
     if world > 1:
         torch.distributed.destroy_process_group()
     return out
+
+
+def _evaluate_sequences(policy: Any, ds: Any, device: str, max_batches: int,
+                        is_cuda: bool) -> dict[str, float]:
+    """Validation of a recurrent policy: its validation episodes run from their first step with the hidden
+    state carried through, as served, and the loss parts (and "pos_err", the mean absolute error in rad of
+    the next step's leader angles) are averaged over the valid steps. A window is a tenth of an episode, so
+    the cap is 10 x max_val_batches windows: validation must see whole episodes."""
+    import torch
+
+    from policy_server.samples import to_torch
+
+    policy.eval()
+    sums: dict[str, float] = {}
+    n_total = 0.0
+    with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16, enabled=is_cuda):
+        for i, w in enumerate(ds.windows(0)):
+            if i >= 10 * max_batches:
+                break
+            b = to_torch(ds.batch(w), device)
+            if i > 0 and policy.final_state is not None:
+                b["h0"], b["c0"] = policy.final_state
+            _, parts = policy(b)
+            n = float(b["valid"].sum())
+            for k, v in parts.items():
+                sums[k] = sums.get(k, 0.0) + v * n
+            n_total += n
+    policy.train()
+    policy.final_state = None  # a training window must not inherit the validation streams' state
+    return {k: v / max(n_total, 1.0) for k, v in sums.items()}
 
 
 def _imagenet_consts():

@@ -16,6 +16,12 @@ What runs is the deployment's code, in one process and without Zenoh (biact.expe
   ActionChunk wire message into the driver's own chunk gate (ArmDriver.offer_chunk). Full chunks run the
   bilateral follower law; position-only chunks (fields ["pos"]) the position-only law, exactly as on the rig.
 
+Each checkpoint runs with the chunk execution its config.json recommends (policy_server.variants.Execution:
+the schedule, blend and ensembling), unless --deployment names a rig whose [rigs.<rig>.chunks] table is to
+be used (as the arm driver would) or --replan-s/--threshold override the schedule. A recurrent checkpoint
+(`lstm`) is stepped once per 10 ms chunk, with its hidden state started afresh by the same rule the policy
+server applies (policy_server.recurrent: the episode's start event, the command into autonomous).
+
 The result is therefore the same on a slow CPU and a fast GPU; only wall time differs. An autonomous episode
 holds at home for a moment after the reset before the policy takes over (sim_session.AUTONOMOUS_SETTLE_S),
 and ends when the place stage or a failure latches, or max_s after the switch.
@@ -68,6 +74,8 @@ class ChunkPolicy(Protocol):
     def check(self, obs: Any) -> str | None: ...
 
     def predict(self, obs: Any) -> Any: ...  # -> policy_server.runner.PolicyChunk
+
+    # and, for a recurrent checkpoint: `recurrent = True` and reset(), which starts its state from zeros
 
 
 @dataclass
@@ -172,6 +180,9 @@ class EpisodeResult:
     watchdog_holds: int
     grip_tau_true: float  # median true contact torque on the gripper joint while held (N*m), nan if never
     video: str = ""
+    start_xy: list[float] = field(default_factory=list)  # the object's start offset from the pick centre (m)
+    start_yaw: float = math.nan  # and its start yaw (rad)
+    recurrent_resets: int = 0  # times a recurrent policy's state started afresh (1 per episode: the switch)
 
 
 class InProcessPolicy:
@@ -191,10 +202,13 @@ class InProcessPolicy:
         self.policy_s = 0.0
         self.rejected: dict[str, int] = {}
         self.not_ready: dict[str, int] = {}
+        self.boundaries: Any = None
         session.on_block = self._on_block
+        session.on_operator = self._on_operator
 
     def use(self, policy: ChunkPolicy) -> None:
         """Serve this policy from the next episode on (a fresh window, as a freshly started server)."""
+        from policy_server.recurrent import EpisodeBoundaries
         from policy_server.window import ObservationWindow
 
         self.policy = policy
@@ -202,6 +216,14 @@ class InProcessPolicy:
         self.last_obs_t = -1
         self.inferences, self.policy_s = 0, 0.0
         self.rejected, self.not_ready = {}, {}
+        # a recurrent policy's state: the policy server's rule, fed what an operator console sends
+        self.boundaries = EpisodeBoundaries(policy.cfg.dt_ns) if getattr(policy, "recurrent", False) else None
+        if self.boundaries is not None:
+            policy.reset()
+
+    def _on_operator(self, msg: Any) -> None:
+        if self.boundaries is not None:
+            self.boundaries.note(msg)
 
     def _on_block(self, msg: Any, buffer: Any) -> None:
         if self.window is not None and msg.arm in self.window.blocks:
@@ -254,6 +276,8 @@ class InProcessPolicy:
         reason = policy.check(obs)
         if reason is not None:
             raise BiactError(f"the policy refused the observation: {reason}")
+        if self.boundaries is not None and self.boundaries.before_step(obs.t_ns) is not None:
+            policy.reset()
         t = time.perf_counter()
         ch = policy.predict(obs)
         self.policy_s += time.perf_counter() - t
@@ -334,9 +358,13 @@ class EvalRig:
     def run_episode(self, policy: ChunkPolicy, seed: int, *, label: str, max_s: float = 15.0,
                     seen: bool = False, on_frame: Callable[[np.ndarray], None] | None = None,
                     frame_every: int = 40, video_camera: str = "side",
-                    trace: dict[str, list] | None = None) -> EpisodeResult:
+                    trace: dict[str, list] | None = None,
+                    gripper_trace: dict[str, list] | None = None) -> EpisodeResult:
         """One autonomous episode in lockstep (see the module docstring). `trace`, if given, receives the
-        follower's measured positions per tick ("follower_pos") for fidelity checks."""
+        follower's measured positions per tick ("follower_pos") for fidelity checks; `gripper_trace` every
+        10 ms from the switch on: "t" (s), the follower gripper's "tau" (its RFOB estimate, what the policy
+        sees), "tau_true" (MuJoCo's contact torque on it), "pos" (rad), "held" (1 while both fingers touch
+        the object)."""
 
         session, p = self.session, self.pair
         self.source.use(policy)
@@ -363,6 +391,14 @@ class EvalRig:
                 left, right, _, _ = task.contacts(world)
                 if left and right:
                     grip.append(float(world.true_contact_torque(self.fname, out=true_tau)[-1]))
+            if gripper_trace is not None and k % 10 == 0:
+                gripper_trace.setdefault("t", []).append(k * 1e-3)
+                gripper_trace.setdefault("tau", []).append(float(p.controller.follower.tau[-1]))
+                gripper_trace.setdefault("tau_true", []).append(
+                    float(world.true_contact_torque(self.fname, out=true_tau)[-1]))
+                gripper_trace.setdefault("pos", []).append(float(p.fp[-1]))
+                left, right, _, _ = task.contacts(world)
+                gripper_trace.setdefault("held", []).append(float(left and right))
 
         if isinstance(policy, ReplayPolicy):
             policy.start_ns = 0
@@ -373,6 +409,10 @@ class EvalRig:
         if not failure and not run.success:
             failure = f"timeout after {max_s:g} s"
         src = self.source
+        start = session.sim.episode_setup
+        start_xy: list[float] = []
+        if start is not None and start.object_start is not None:
+            start_xy = [float(v) for v in np.asarray(start.object_start)[:2] - task.pick_center]
         return EpisodeResult(
             checkpoint=label, object=task.obj.name, seen=seen, seed=seed,
             stages={s: bool(run.final.get(s)) for s in names}, success=run.success,
@@ -383,6 +423,8 @@ class EvalRig:
             pos_only_ticks=counts["pos_only"], bilateral_ticks=counts["bilateral"],
             watchdog_holds=p.counters["watchdog_holds"] - holds0,
             grip_tau_true=float(np.median(grip)) if grip else math.nan,
+            start_xy=start_xy, start_yaw=float(getattr(task, "start_yaw", math.nan)),
+            recurrent_resets=src.boundaries.counters["recurrent_resets"] if src.boundaries is not None else 0,
         )
 
 
@@ -414,6 +456,34 @@ class CheckpointSpec:
     cameras: list[str] = field(default_factory=list)
     image_size: list[int] = field(default_factory=list)
     chunk_size: int = 0
+    chunks: dict[str, Any] = field(default_factory=dict)  # the chunk execution it ran with (ChunkConfig)
+
+
+def execution_for(meta: dict[str, Any] | None, chunk_cfg: Any = None, schedule: Any = None,
+                  source: str = "--checkpoint") -> Any:
+    """The ChunkConfig a checkpoint (its config.json `meta`; None: the replay policy) is evaluated with:
+    `chunk_cfg` when given (a deployment's rig table), else the checkpoint's recommended execution, else the
+    driver's defaults; `schedule` overrides the schedule. A recurrent checkpoint must re-plan at its step."""
+    from common.chunk_schedule import ChunkSchedule
+    from services.arm_driver.config import ChunkConfig
+
+    cfg = chunk_cfg
+    if cfg is None:
+        rec = (meta or {}).get("execution")
+        cfg = ChunkConfig()
+        if rec:
+            cfg = dataclasses.replace(cfg, blend_s=float(rec["blend_s"]), ensemble_m=float(rec["ensemble_m"]),
+                                      schedule=ChunkSchedule(float(rec["replan_s"]), float(rec["threshold"])))
+    if schedule is not None:
+        cfg = dataclasses.replace(cfg, schedule=schedule)
+    if meta and meta.get("recurrent"):
+        step_s = int(meta["robot"]["dt_ns"]) * 1e-9
+        if abs(cfg.schedule.replan_s - step_s) > 1e-9:
+            raise BiactError(f"{source}: the recurrent {meta.get('variant')} checkpoint is stepped once "
+                             f"per chunk, every {step_s:g} s as trained; replan_s {cfg.schedule.replan_s:g} "
+                             f"would step it at another rate (leave the schedule to the checkpoint, or set "
+                             f"replan_s = {step_s:g})")
+    return cfg
 
 
 def _labels(paths: Sequence[str], labels: Sequence[str] | None) -> list[str]:
@@ -435,9 +505,9 @@ def evaluate(checkpoints: Sequence[str], objects: Sequence[str], episodes: int, 
              ) -> tuple[list[CheckpointSpec], list[EpisodeResult]]:
     """Every checkpoint x object x episode (seeds seed .. seed+episodes-1, the same for every checkpoint, so
     the comparison is paired). `chunk_cfg` (services.arm_driver.config.ChunkConfig: timeout, blend,
-    ensembling, the chunk schedule) defaults to the driver's defaults; `schedule` (common.chunk_schedule)
-    overrides its schedule. Returns the checkpoint descriptions and one result per
-    episode."""
+    ensembling, the chunk schedule) applies to every checkpoint when given; by default each runs with its
+    own recommended execution (execution_for); `schedule` (common.chunk_schedule) overrides the schedule.
+    Returns the checkpoint descriptions and one result per episode."""
     from tqdm import tqdm
 
     from sim.objects import OBJECTS, TRAINING_OBJECTS
@@ -462,11 +532,16 @@ def evaluate(checkpoints: Sequence[str], objects: Sequence[str], episodes: int, 
     runners: list[Any] = [None if path == REPLAY else load_runner(Path(path)) for path in checkpoints]
     arm = next((r.cfg.arms[0] for r in runners if r is not None and r.cfg.arms), "main")
     cameras = _scene_cameras(arm)
+    executions: list[Any] = []
     for path, label, runner in zip(checkpoints, names, runners, strict=True):
+        ex = execution_for(None if runner is None else runner.meta, chunk_cfg, schedule,
+                           f"--checkpoint {path}")
+        executions.append(ex)
         if runner is None:
             policies.append(None)
             specs.append(CheckpointSpec(label, path, variant=REPLAY, fields=["pos", "vel", "tau"],
-                                        model_id=REPLAY, exec_mode="autonomous", chunk_size=20))
+                                        model_id=REPLAY, exec_mode="autonomous", chunk_size=20,
+                                        chunks=asdict(ex)))
             continue
         check_compatible(runner, robot_joints, cameras, f"--checkpoint {path}")
         _check_aspect(runner, render_size, f"--checkpoint {path}")
@@ -478,7 +553,7 @@ def evaluate(checkpoints: Sequence[str], objects: Sequence[str], episodes: int, 
         specs.append(CheckpointSpec(label, str(path), variant=c.variant, fields=list(runner.fields),
                                     model_id=runner.model_id, exec_mode=get_variant(c.variant).exec_mode,
                                     cameras=list(c.cameras), image_size=list(c.image_size),
-                                    chunk_size=int(c.chunk_size)))
+                                    chunk_size=int(c.chunk_size), chunks=asdict(ex)))
         policies.append(runner)
 
     results: list[EpisodeResult] = []
@@ -487,11 +562,17 @@ def evaluate(checkpoints: Sequence[str], objects: Sequence[str], episodes: int, 
     ok = 0
     try:
         for obj in objects:
-            rig = EvalRig(task, obj, arm, robot=robot, robot_config=robot_config, render_size=render_size,
-                          chunk_cfg=chunk_cfg, jpeg_quality=jpeg_quality, schedule=schedule)
+            rig: EvalRig | None = None
+            rig_cfg: Any = None
             try:
                 replays: dict[int, Any] = {}
-                for policy, spec in zip(policies, specs, strict=True):
+                for policy, spec, ex in zip(policies, specs, executions, strict=True):
+                    if rig is None or ex != rig_cfg:  # the executors and the gate are built with the rig
+                        if rig is not None:
+                            rig.close()
+                        rig = EvalRig(task, obj, arm, robot=robot, robot_config=robot_config,
+                                      render_size=render_size, chunk_cfg=ex, jpeg_quality=jpeg_quality)
+                        rig_cfg = ex
                     for i in range(episodes):
                         s = seed + i
                         pol = policy
@@ -517,7 +598,8 @@ def evaluate(checkpoints: Sequence[str], objects: Sequence[str], episodes: int, 
                         if on_result is not None:
                             on_result(r)
             finally:
-                rig.close()
+                if rig is not None:
+                    rig.close()
     finally:
         bar.close()
     return specs, results
@@ -703,17 +785,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seed of the first episode, S+i for episode i (default 1000: start states that "
                              "`biact sim collect` did not train on)")
     parser.add_argument("--deployment", type=Path, default=None, metavar="TOML",
-                        help="take the chunk execution settings (timeout, blend, ensembling) from this "
-                             "deployment file's rig, as the arm driver would (default: the driver's "
-                             "defaults, which deploy/sim.toml repeats)")
+                        help="take the chunk execution settings (timeout, blend, ensembling, schedule) "
+                             "from this deployment file's rig, as the arm driver would, for every "
+                             "checkpoint (default: each checkpoint's recommended execution, in its "
+                             "config.json)")
     parser.add_argument("--rig", default="omx", help="rig of --deployment (default omx)")
     parser.add_argument("--max-s", type=float, default=15.0, help="sim seconds before an episode is cut off")
     parser.add_argument("--replan-s", type=float, default=None, metavar="S",
                         help="a new chunk at least this often in sim time (common.chunk_schedule; default: "
-                             "the --deployment rig's, else 0.1 as the driver's)")
+                             "the --deployment rig's, else each checkpoint's: 0.1 Bi-ACT, 0.01 lstm)")
     parser.add_argument("--threshold", type=float, default=None,
                         help="...or when fewer than this fraction of k rows are left (default: the "
-                             "--deployment rig's, else 0.5)")
+                             "--deployment rig's, else the checkpoint's, 0.5)")
     parser.add_argument("--render-size", type=hw_size, default=DEFAULT_RENDER, metavar="HxW",
                         help="size the cameras render at before the policy's resize (default 360x640, the "
                              "recording size)")
@@ -754,19 +837,20 @@ def run(args: argparse.Namespace) -> int:
                    f"{r.wall_s:5.1f} s, {r.inferences} chunks{why}")
 
     from common.chunk_schedule import ChunkSchedule
-    from services.arm_driver.config import ChunkConfig
 
-    chunk_cfg = ChunkConfig()
+    chunk_cfg = None  # each checkpoint's own recommended execution
     if args.deployment is not None:
         from services.arm_driver.config import load_driver_config
 
         chunk_cfg = load_driver_config(args.deployment, args.rig).rig.chunks
-    base = chunk_cfg.schedule
-    try:
-        schedule = ChunkSchedule(replan_s=base.replan_s if args.replan_s is None else args.replan_s,
-                                 threshold=base.threshold if args.threshold is None else args.threshold)
-    except ValueError as exc:
-        raise ConfigError("--replan-s/--threshold", "schedule", str(exc)) from None
+    schedule = None
+    if args.replan_s is not None or args.threshold is not None:
+        base = chunk_cfg.schedule if chunk_cfg is not None else ChunkSchedule()
+        try:
+            schedule = ChunkSchedule(replan_s=base.replan_s if args.replan_s is None else args.replan_s,
+                                     threshold=base.threshold if args.threshold is None else args.threshold)
+        except ValueError as exc:
+            raise ConfigError("--replan-s/--threshold", "schedule", str(exc)) from None
     t = time.perf_counter()
     specs, results = evaluate(args.checkpoint, objects, args.episodes, task=args.task, seed=args.seed,
                               labels=args.labels, max_s=args.max_s, schedule=schedule,
@@ -778,11 +862,11 @@ def run(args: argparse.Namespace) -> int:
     print()
     print(format_table(specs, rows))
     settings = {"task": args.task, "objects": objects, "episodes": args.episodes, "seed": args.seed,
-                "max_s": args.max_s, "replan_s": schedule.replan_s, "threshold": schedule.threshold,
-                "render_size": list(args.render_size),
+                "max_s": args.max_s, "render_size": list(args.render_size),
                 "jpeg_quality": args.jpeg_quality,
                 "lockstep": True, "wall_s": time.perf_counter() - t,
-                "chunks": asdict(chunk_cfg)}
+                # the deployment's table when given, else each checkpoint's own (checkpoints[i].chunks)
+                "chunks": asdict(chunk_cfg) if chunk_cfg is not None else "per checkpoint"}
     write_results(out / "results.json", specs, results, rows, settings)
     plot_success(specs, rows, out / "success.png")
     total = sum(r.success for r in results)

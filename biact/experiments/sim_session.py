@@ -92,6 +92,9 @@ class SimSession:
         self.on_block: Callable[[Any, BlockBuffer], None] | None = None  # (JointStateBlock, buffer)
         self.on_world: Callable[[WorldState], None] | None = None
         self.on_event: Callable[[EpisodeEvent], None] | None = None  # the driver's episode marks
+        # what this session sends as an operator console would (EpisodeEvents, Commands): in-process
+        # listeners see what a policy server subscribed to the rig's episode and cmd keys would see
+        self.on_operator: Callable[[Any], None] | None = None
         self._marks: list[EpisodeEvent] = []
         self.rig.start()
 
@@ -146,8 +149,17 @@ class SimSession:
         run_rig(self.rig, self.pacer, gate=gate, until=done, max_ticks=max_ticks)
 
     def _event(self, event: str, name: str, meta: dict[str, Any] | None = None) -> None:
-        self.sim.submit_event(EpisodeEvent(t_ns=self.rig.now_ns(), rig=self.driver.rig, event=event,
-                                           episode=name, task=self.rig.config.task, meta=meta or {}))
+        ev = EpisodeEvent(t_ns=self.rig.now_ns(), rig=self.driver.rig, event=event, episode=name,
+                          task=self.rig.config.task, meta=meta or {})
+        if self.on_operator is not None:
+            self.on_operator(ev)
+        self.sim.submit_event(ev)
+
+    def _command(self, mode: str, reason: str) -> None:
+        cmd = Command(t_ns=self.rig.now_ns(), rig=self.driver.rig, mode=mode, reason=reason)
+        if self.on_operator is not None:
+            self.on_operator(cmd)
+        self.driver.submit_command(cmd)
 
     def _has_mark(self, name: str, *keys: str) -> bool:
         return any(m.episode == name and any(m.meta.get(k) for k in keys) for m in self._marks)
@@ -223,8 +235,7 @@ class SimSession:
         settle_end = run.start_tick + int(round(settle_s / TICK_S))
         if settle_end > self.driver.tick:
             self.run(max_ticks=settle_end - self.driver.tick)
-        self.driver.submit_command(Command(t_ns=self.rig.now_ns(), rig=self.driver.rig, mode="autonomous",
-                                           reason=f"episode {name}"))
+        self._command("autonomous", f"episode {name}")
         run.switch_tick = self.driver.tick
         end_at: list[int] = []
 

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from common.chunk_schedule import CHUNK_MODES
 from common.motor_bus import BusFault, MotorBus
 from services.arm_driver.chunk_executor import ChunkExecutor, Coverage, TimedChunk
 from services.arm_driver.safety import ArmLimits, check_chunk, check_command_arms
@@ -35,7 +36,7 @@ from services.arm_driver.state_block import StateBlockAccumulator
 
 log = logging.getLogger("biact.arm_driver")
 
-CHUNK_MODES = ("autonomous", "replay")  # modes whose leader reference comes from chunks
+# CHUNK_MODES (re-exported here): the modes whose leader reference comes from chunks
 
 
 @dataclass

@@ -27,7 +27,9 @@ PICK_CENTER = (0.19, -0.10)
 PICK_HALF = 0.035  # square marker half-size
 PLACE_CENTER = (0.19, 0.10)
 PLACE_RADIUS = 0.05
-START_JITTER = 0.015  # object start offset inside the pick area, uniform per axis
+# Object start offset from the pick centre, uniform per axis (m); the yaw is uniform over the full circle.
+# +-25 mm (it was +-15): a policy must find the object in its images, not replay one reach (issue 13).
+START_JITTER = 0.025
 LIFT_MIN = 0.015  # m above its start height before a grasp counts as a pick
 REST_SPEED = 0.05  # m/s: an object slower than this and touching the table is resting
 # sim.robots.omx puts the pads 16 mm off the centre line at slide 0, a 12-70 mm stroke; the real gripper's

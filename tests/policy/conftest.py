@@ -40,3 +40,20 @@ def tiny_ckpt(tmp_path_factory, episodes) -> Path:
             overrides={"chunk_size": 10},
         )
     )
+
+
+@pytest.fixture(scope="session")
+def lstm_cfg(episodes):
+    """The recurrent lstm variant's config, sized from the synthetic episodes."""
+    from policy_server.configuration_biact import BiActConfig
+
+    return BiActConfig.from_preset("tiny", variant="lstm", image_size=IMAGE).with_robot(
+        arms=episodes[0].arms, joints=episodes[0].joints, cameras=sorted(episodes[0].images))
+
+
+@pytest.fixture(scope="session")
+def lstm_ckpt(tmp_path_factory, episodes) -> Path:
+    """A tiny recurrent lstm checkpoint (a few truncated-BPTT steps: a real trained model, not a good one)."""
+    out = tmp_path_factory.mktemp("ckpt") / "lstm"
+    return train(TrainConfig(data=episodes, out=out, variant="lstm", preset="tiny", steps=6, image_size=IMAGE,
+                             progress=False, val_fraction=0.34, overrides={"seq_len": 16, "batch_size": 2}))

@@ -3,6 +3,7 @@ tamper detection, resume, every variant sized from a bimanual robot, and observa
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -129,15 +130,23 @@ def test_every_variant_sizes_from_a_bimanual_robot(variant):
     assert cfg.action_dim == n_out and len(cfg.joints_of("right")) == 7
     policy = get_variant(variant).load_class()(cfg)
     from policy_server.samples import ChunkDataset, to_torch
+    from policy_server.sequences import SequenceStreams
 
-    batch = to_torch(ChunkDataset(eps, cfg).batch([0, 5, 10]), "cpu")
+    per_field = {f"l1_{f}" for f in cfg.out_fields}
+    if get_variant(variant).recurrent:  # trained on windows of whole episodes (truncated BPTT)
+        streams = SequenceStreams(eps, dataclasses.replace(cfg, seq_len=5), n_streams=1)
+        batch = to_torch(streams.batch(next(streams.windows(0))), "cpu")
+        per_field |= {"pos_err"}
+    else:
+        batch = to_torch(ChunkDataset(eps, cfg).batch([0, 5, 10]), "cpu")
     loss, parts = policy(batch)
     loss.backward()
-    per_field = {f"l1_{f}" for f in cfg.out_fields} if variant != "lstm" else set()
     assert torch.isfinite(loss) and set(parts) == {"l1", "kl", "loss"} | per_field
     policy.eval()
+    state = batch["state"].reshape(-1, cfg.state_dim)[:3]
+    images = torch.zeros((3, len(cfg.cameras), *cfg.image_size, 3), dtype=torch.uint8)
     with torch.no_grad():
-        out = policy.predict_chunk(batch["state"], batch["images"])
+        out = policy.predict_chunk(state, images)
     assert out.shape == (3, 4, n_out)
 
 

@@ -12,6 +12,7 @@ from sim.kinematics.omx import OMX_LIMITS, OmxKinematics, fk, ik
 from sim.objects import HARDNESS_CLASSES, OBJECTS, TRAINING_OBJECTS, get_object, grasp_height
 from sim.robots import omx
 from sim.tasks import make_task
+from sim.tasks.pick_place import START_JITTER
 from sim.world import SimWorld
 
 PAPER = {  # name: (size mm, mass g, hardness) from the paper's object table
@@ -87,7 +88,7 @@ def test_object_rests_on_the_table_in_the_pick_area(name: str) -> None:
     world = SimWorld(scene)
     task.reset(world, seed=5)
     start = task.object_position(world)
-    assert np.all(np.abs(start[:2] - task.pick_center) <= 0.0151)
+    assert np.all(np.abs(start[:2] - task.pick_center) <= START_JITTER + 1e-4)
     world.step(800)
     end = task.object_position(world)
     assert np.linalg.norm(end[:2] - start[:2]) < 0.004, name

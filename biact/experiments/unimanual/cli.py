@@ -1,0 +1,295 @@
+"""`biact experiment unimanual --preset fast|paper [--objects-file FILE]`: the paper's unimanual experiment.
+
+    biact experiment unimanual --preset fast                       # this machine, ~2 h, resumable
+    biact experiment unimanual --preset fast --stages record,train # just the first two stages
+    biact experiment unimanual --preset paper --out runs/paper     # a GPU machine (README)
+    biact experiment unimanual --preset fast --objects-file my_objects.toml
+
+Stages (see biact.experiments.unimanual): record -> train -> select -> test -> report. Each picks up where a
+stopped run left off (the first missing demonstration, checkpoint or trial), so the same command line run
+again continues. DIR/experiment.log is the human log of every run; DIR/results.md, results.json and
+results.png the table; DIR/torque_hardness.png and torque_consistency.png the torque analysis.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from common.errors import BiactError, ConfigError
+
+STAGES = ("record", "train", "select", "test", "report")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from biact.experiments.unimanual.presets import PRESETS, VARIANTS
+
+    p.add_argument("--preset", default="fast", choices=list(PRESETS),
+                   help="fast: this CPU machine (~2 h); paper: the paper's model size on a GPU machine; "
+                        "smoke: the CI pipeline check (default fast)")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="experiment folder (default runs/unimanual-<preset>); run again to resume")
+    p.add_argument("--objects-file", type=Path, default=None, metavar="TOML",
+                   help="more test objects defined in TOML (sim.object_file documents the format)")
+    p.add_argument("--stages", default=",".join(STAGES), metavar="A,B",
+                   help=f"stages to run, in order (default all: {','.join(STAGES)})")
+    p.add_argument("--variants", default=",".join(VARIANTS), metavar="A,B",
+                   help=f"variants to train and test (default {','.join(VARIANTS)})")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes for training and trials (default: the preset's, 2 for fast)")
+
+
+class _Log:
+    """Prints and appends to DIR/experiment.log (with a time stamp): the run a person can follow."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        path.parent.mkdir(parents=True, exist_ok=True)
+
+    def __call__(self, text: str) -> None:
+        print(text, flush=True)
+        with open(self.path, "a") as f:
+            f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  {text}\n")
+
+
+def run(args: argparse.Namespace) -> int:
+    from biact.experiments.unimanual.presets import PRESETS, VARIANTS
+
+    preset = PRESETS[args.preset]
+    stages = [s.strip() for s in args.stages.split(",") if s.strip()]
+    bad = [s for s in stages if s not in STAGES]
+    if bad:
+        raise ConfigError("--stages", "stages", f"unknown {bad}", ", ".join(STAGES))
+    variants = tuple(v.strip() for v in args.variants.split(",") if v.strip())
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad:
+        raise ConfigError("--variants", "variants", f"unknown {bad}", ", ".join(VARIANTS))
+    variants = tuple(v for v in VARIANTS if v in variants)  # the paper's order
+    out: Path = args.out or Path("runs") / f"unimanual-{preset.name}"
+    workers = args.workers or preset.workers
+    if workers < 1:
+        raise ConfigError("--workers", "workers", f"got {workers}", ">= 1")
+    say = _Log(out / "experiment.log")
+    logging.getLogger("biact.arm_driver").setLevel(logging.WARNING)
+    file_objects = _file_objects(args.objects_file)
+    objects = _objects(preset, file_objects)
+    say(f"biact experiment unimanual --preset {preset.name}: {out}/ ({', '.join(stages)}; variants "
+        f"{', '.join(variants)}; {len(objects)} objects; {workers} worker(s))")
+    timings = _Timings(out / "timings.json")
+    for stage in stages:
+        t = time.monotonic()
+        say(f"== {stage}")
+        if stage == "record":
+            from biact.experiments.unimanual.record import record_demos
+
+            record_demos(out, preset, say=say)
+        elif stage == "train":
+            _need_demos(out, preset)
+            from biact.experiments.unimanual.training import train_all
+
+            train_all(out, preset, variants, workers=workers, say=say)
+        elif stage == "select":
+            select(out, preset, variants, workers, say, args.objects_file)
+        elif stage == "test":
+            test(out, preset, variants, objects, workers, say, args.objects_file)
+        elif stage == "report":
+            report(out, preset, variants, objects, say, timings)
+        timings.add(stage, time.monotonic() - t)
+        say(f"   {stage}: {(time.monotonic() - t) / 60:.1f} min this run, "
+            f"{timings.get(stage) / 60:.1f} min over all runs")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------ stages
+
+
+def _need_demos(out: Path, preset: Any) -> None:
+    from biact.experiments.unimanual.record import kept_demos
+
+    kept = kept_demos(out)
+    short = {o: len(v) for o, v in kept.items() if len(v) < preset.demos_per_object}
+    if short:
+        raise BiactError(f"{out}: demonstrations missing ({short} of {preset.demos_per_object} per object): "
+                         "run the record stage first")
+
+
+def _checkpoint(out: Path, variant: str, seed: int) -> Path:
+    from biact.experiments.unimanual.training import checkpoint_dir
+
+    ck = checkpoint_dir(out, variant, seed)
+    if not (ck / "DONE.json").is_file():
+        raise BiactError(f"{ck}: no finished checkpoint: run the train stage first")
+    return ck
+
+
+def select(out: Path, preset: Any, variants: tuple[str, ...], workers: int, say: Any,
+           objects_file: Path | None) -> dict[str, Any]:
+    """Each variant's execution, chosen on the validation seeds of the trained objects with the first
+    training seed's checkpoint: the most full successes, the first (prior default) candidate on a tie."""
+    from biact.experiments.unimanual.presets import DEMO_OBJECTS
+    from biact.experiments.unimanual.protocol import Ledger, val_seeds, write_json
+    from biact.experiments.unimanual.trials import TrialGroup, execution_id, run_trials
+
+    groups, cands = [], {}
+    for v in variants:
+        cands[v] = preset.candidates_for(v)
+        if len(cands[v]) < 2:
+            continue  # nothing to choose
+        ck = str(_checkpoint(out, v, 0))
+        for ex in cands[v]:
+            for obj in DEMO_OBJECTS:
+                groups.append(TrialGroup("val", v, 0, ck, obj, True, val_seeds(preset), ex.to_dict(),
+                                         preset.camera_size, preset.max_s,
+                                         objects_file=str(objects_file or "")))
+    if groups:
+        say(f"selection: {sum(len(g.seeds) for g in groups)} validation trials (seeds "
+            f"{preset.val_seed0}-{preset.val_seed0 + preset.val_trials - 1}, trained objects only)")
+    records = run_trials(groups, Ledger(out / "val_trials.jsonl"), workers=workers, desc="select")
+    chosen: dict[str, Any] = {}
+    for v in variants:
+        rows = []
+        for ex in cands[v]:
+            mine = [r for r in records if r["variant"] == v and r["execution_id"] == execution_id(ex)]
+            rows.append({"execution": ex.to_dict(), "execution_id": execution_id(ex),
+                         "success": sum(bool(r["success"]) for r in mine), "n": len(mine)})
+        best = max(range(len(rows)), key=lambda i: (rows[i]["success"], -i))
+        chosen[v] = {"execution": rows[best]["execution"], "execution_id": rows[best]["execution_id"],
+                     "candidates": rows}
+        txt = ", ".join(f"m={r['execution']['ensemble_m']:g}: {r['success']}/{r['n']}" for r in rows)
+        say(f"  {v}: {txt if len(rows) > 1 else 'one candidate'} -> ensemble_m "
+            f"{rows[best]['execution']['ensemble_m']:g}, replan {rows[best]['execution']['replan_s']:g} s")
+    old = _read_json(out / "selection.json")
+    write_json(out / "selection.json", {**old, **chosen})
+    return chosen
+
+
+def _selection(out: Path, variants: tuple[str, ...]) -> dict[str, Any]:
+    sel = _read_json(out / "selection.json")
+    missing = [v for v in variants if v not in sel]
+    if missing:
+        raise BiactError(f"{out / 'selection.json'}: no execution chosen for {missing}: run the select stage")
+    return sel
+
+
+def test(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str], workers: int, say: Any,
+         objects_file: Path | None) -> list[dict[str, Any]]:
+    from biact.experiments.unimanual.presets import DEMO_OBJECTS
+    from biact.experiments.unimanual.protocol import Ledger, test_seeds
+    from biact.experiments.unimanual.trials import TrialGroup, run_trials
+
+    sel = _selection(out, variants)
+    groups = []
+    # training seed first: a run cut short still compares every variant on every object
+    for s in range(preset.train_seeds):
+        for obj in objects:
+            for v in variants:
+                groups.append(TrialGroup("test", v, s, str(_checkpoint(out, v, s)), obj, obj in DEMO_OBJECTS,
+                                         test_seeds(preset, s), sel[v]["execution"], preset.camera_size,
+                                         preset.max_s, objects_file=str(objects_file or ""),
+                                         traces=str(out / "traces")))
+    say(f"test: {sum(len(g.seeds) for g in groups)} trials ({len(variants)} variants x {preset.train_seeds} "
+        f"training seeds x {len(objects)} objects x {preset.trials} seeds from {preset.test_seed0}), "
+        "lockstep")
+    return run_trials(groups, Ledger(out / "test_trials.jsonl"), workers=workers, desc="test")
+
+
+def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str], say: Any,
+           timings: Any) -> dict[str, Any]:
+    from biact.experiments.unimanual import report as rep
+    from biact.experiments.unimanual import torque
+    from biact.experiments.unimanual.presets import DEMO_OBJECTS
+    from biact.experiments.unimanual.protocol import Ledger, write_json
+    from sim.tasks.pick_place import START_JITTER
+
+    trials = [t for t in Ledger(out / "test_trials.jsonl")
+              if t["variant"] in variants and t["object"] in objects]
+    if not trials:
+        raise BiactError(f"{out / 'test_trials.jsonl'}: no test trials yet: run the test stage")
+    order = [o for o in DEMO_OBJECTS if o in objects] + [o for o in objects if o not in DEMO_OBJECTS]
+    paper = rep.load_paper()
+    summary = rep.summarize(trials, variants, order, DEMO_OBJECTS, paper)
+    expected = len(variants) * preset.train_seeds * len(objects) * preset.trials
+    xy = [t["start_xy"] for t in trials if t.get("start_xy")]
+    yaw = [t["start_yaw"] for t in trials if t.get("start_yaw") is not None]
+    spread = {"position_jitter_m": START_JITTER, "yaw_range_rad": [-3.141592653589793, 3.141592653589793],
+              "measured_x_m": [min(p[0] for p in xy), max(p[0] for p in xy)] if xy else None,
+              "measured_y_m": [min(p[1] for p in xy), max(p[1] for p in xy)] if xy else None,
+              "measured_yaw_rad": [min(yaw), max(yaw)] if yaw else None}
+    sel = _read_json(out / "selection.json")
+    header = (f"# Unimanual pick-and-place, `--preset {preset.name}` ({len(trials)} of {expected} test "
+              f"trials)\n\nSuccess in % with 95 % Wilson intervals, {preset.train_seeds} training seeds x "
+              f"{preset.trials} "
+              f"trials per cell (test seeds {preset.test_seed0}+, fresh start states: object within "
+              f"+-{START_JITTER * 1e3:.0f} mm of the pick centre per axis, any yaw). 'paper' is the paper's "
+              "Pick/Move/Place/Total for the same cell. Forces: median over the cell's trials. Executions "
+              "chosen on validation seeds " + ", ".join(
+                  f"{v}: ensemble_m {sel[v]['execution']['ensemble_m']:g}, "
+                  f"replan {sel[v]['execution']['replan_s']:g} s"
+                  for v in variants if v in sel) + ".")
+    md = rep.markdown(summary, variants, header)
+    (out / "results.md").write_text(md)
+    rep.plot(summary, variants, order, out / "results.png",
+             f"unimanual pick-and-place, --preset {preset.name}: total success (95 % Wilson), "
+             "paper as diamonds")
+    hard = torque.plot_hardness(trials, order, out / "torque_hardness.png")
+    cons = torque.plot_consistency(trials, out / "torque_consistency.png")
+    write_json(out / "results.json", {"preset": preset.name, "variants": list(variants), "objects": order,
+                                      "trials": len(trials), "expected_trials": expected,
+                                      "start_state": spread, "selection": sel, "summary": summary,
+                                      "torque": {"hardness": hard, "consistency": cons},
+                                      "timings_s": timings.all()})
+    say(md)
+    say(f"results: {out / 'results.md'}, {out / 'results.json'}, {out / 'results.png'}, "
+        f"{out / 'torque_hardness.png'}, {out / 'torque_consistency.png'}")
+    return summary
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+
+def _file_objects(path: Path | None) -> list[str]:
+    if path is None:
+        return []
+    from sim.object_file import register_objects_file
+
+    return register_objects_file(path)
+
+
+PAPER_OBJECTS = ("foam_ball", "softball", "table_tennis_ball", "eye_cream", "canele", "soccer_ball",
+                 "honey_bottle", "bell_pepper", "glue_jar")  # the paper's Tab. "Detail of ... Objects"
+
+
+def _objects(preset: Any, extra: list[str]) -> list[str]:
+    base = list(preset.objects) if preset.objects is not None else list(PAPER_OBJECTS)
+    return base + [o for o in extra if o not in base]
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+class _Timings:
+    """Wall seconds per stage, summed over every run of the experiment (it may be run in parts)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.data = _read_json(path)
+
+    def add(self, stage: str, seconds: float) -> None:
+        from biact.experiments.unimanual.protocol import write_json
+
+        self.data[stage] = self.data.get(stage, 0.0) + seconds
+        write_json(self.path, self.data)
+
+    def get(self, stage: str) -> float:
+        return float(self.data.get(stage, 0.0))
+
+    def all(self) -> dict[str, float]:
+        return {**self.data, "total": sum(self.data.values())}

@@ -1,0 +1,87 @@
+"""The experiment's presets: what is recorded, trained and evaluated, fixed before any result is seen.
+
+Everything here is decided a priori (the paper's protocol, ACT's defaults, this machine's budget) or is a
+candidate list that the selection stage chooses from on VALIDATION seeds only (protocol.py). Nothing is
+tuned on the test seeds, the untrained objects, or the table.
+
+- `fast`: this 2-core CPU machine, in about two hours (resumable): the tiny model preset at 64x112 with
+  cameras rendered at 128x224 (an exact 2x, which the JPEG decoder's DCT scaling does for free), 50 Hz
+  cameras, 2000 steps for each ACT variant and 1500 windows for the LSTM.
+- `paper`: a GPU machine: the paper preset (ACT's defaults: d_model 512, ResNet18, k = 100) at the paper's
+  360x640 and ~100 Hz cameras, ACT's learning rate and a longer schedule.
+- `smoke`: the CI check that the whole pipeline runs (one demonstration per object, a few steps, one object,
+  two trials); its numbers mean nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from policy_server.variants import ACT_EXECUTION, RECURRENT_EXECUTION, Execution
+
+VARIANTS = ("lstm", "biact-noforce", "biact")  # the paper's three rows, in its order
+DEMO_OBJECTS = ("foam_ball", "softball")  # the paper's training objects
+
+
+def _ensembling(*ms: float) -> tuple[Execution, ...]:
+    return tuple(Execution(ACT_EXECUTION.replan_s, ACT_EXECUTION.threshold, ACT_EXECUTION.blend_s, m)
+                 for m in ms)
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    model_preset: str  # policy_server.configuration_biact preset
+    image_size: tuple[int, int]  # (H, W) the networks see
+    camera_size: tuple[int, int]  # (H, W) the cameras record and the evaluation renders
+    camera_fps: int
+    steps: dict[str, int]  # optimizer steps per variant (for the lstm: truncated-BPTT windows)
+    demos_per_object: int = 25
+    train_seeds: int = 3
+    overrides: dict[str, dict[str, object]] = field(default_factory=dict)  # BiActConfig fields per variant
+    # validation: trained objects only, seeds from 500, the first training seed's checkpoints
+    val_seed0: int = 500
+    val_trials: int = 10
+    # candidate executions per variant; the first is the prior default and wins ties
+    candidates: dict[str, tuple[Execution, ...]] = field(default_factory=dict)
+    # test: fresh seeds from 2000; training seed k uses 2000 + k*trials ... so no start state repeats
+    test_seed0: int = 2000
+    trials: int = 10
+    objects: tuple[str, ...] | None = None  # None: the nine paper objects (+ --objects-file ones)
+    max_s: float = 12.0  # sim seconds after the switch to autonomous before an episode is cut off
+    demo_max_s: float = 30.0
+    device: str = "cpu"
+    workers: int = 2
+
+    def candidates_for(self, variant: str) -> tuple[Execution, ...]:
+        default = RECURRENT_EXECUTION if variant == "lstm" else ACT_EXECUTION
+        return self.candidates.get(variant, (default,))
+
+
+PRESETS: dict[str, Preset] = {
+    p.name: p
+    for p in (
+        Preset(
+            "fast", "tiny", (64, 112), (128, 224), 50,
+            steps={"biact": 2000, "biact-noforce": 2000, "lstm": 1500},
+            overrides={"lstm": {"batch_size": 8, "seq_len": 50}},
+            candidates={"biact": _ensembling(0.1, 0.3), "biact-noforce": _ensembling(0.1, 0.3)},
+        ),
+        Preset(
+            "paper", "paper", (360, 640), (360, 640), 100,
+            steps={"biact": 40000, "biact-noforce": 40000, "lstm": 20000},
+            overrides={"lstm": {"batch_size": 16, "seq_len": 100, "lr": 1e-4, "lr_backbone": 1e-5}},
+            val_trials=20,
+            candidates={"biact": _ensembling(0.1, 0.03, 0.3), "biact-noforce": _ensembling(0.1, 0.03, 0.3)},
+            device="auto", workers=1, max_s=15.0,
+        ),
+        Preset(
+            "smoke", "tiny", (32, 56), (64, 112), 25,
+            steps={"biact": 4, "biact-noforce": 4, "lstm": 4},
+            overrides={"biact": {"chunk_size": 20}, "biact-noforce": {"chunk_size": 20},
+                       "lstm": {"batch_size": 2, "seq_len": 16}},
+            demos_per_object=1, train_seeds=1, val_trials=1, trials=2, objects=("glue_jar",), max_s=2.0,
+            workers=1,
+        ),
+    )
+}
