@@ -158,7 +158,9 @@ class PolicyServer:
         stall_ms: float = 20.0,
     ) -> None:
         self.runner, self.cfg, self.session = runner, runner.cfg, session
-        self.schedule = schedule or ChunkSchedule()
+        rec = getattr(runner, "meta", {}).get("execution")  # default: the checkpoint's recommended schedule
+        self.schedule = schedule or (ChunkSchedule(rec["replan_s"], rec["threshold"]) if rec
+                                     else ChunkSchedule())
         self.max_rate_hz = max_rate_hz
         self.max_frame_age_ns = int(max_frame_age_ms * 1e6)
         self.stall_s = stall_ms / 1e3

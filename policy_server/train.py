@@ -275,8 +275,9 @@ def train(cfg: TrainConfig) -> CheckpointPath:
             from policy_server.sequences import SequenceStreams
 
             train_ds = SequenceStreams(train_eps, pcfg, n_streams=pcfg.batch_size, seed=cfg.seed + rank)
-            val_one = [e for e in val_eps if getattr(e, "phase", 0) == 0] or val_eps
-            val_ds = SequenceStreams(val_one, pcfg, n_streams=len(val_one), seed=0) if val_eps else None
+            src = val_eps or train_eps  # no validation split: the training files, as chunk models do
+            val_one = [e for e in src if getattr(e, "phase", 0) == 0] or src
+            val_ds = SequenceStreams(val_one, pcfg, n_streams=len(val_one), seed=0)
         else:
             train_ds = ChunkDataset(train_eps, pcfg, augment=True, seed=cfg.seed + rank)
             val_ds = ChunkDataset(val_eps, pcfg) if val_eps else None
@@ -298,9 +299,9 @@ def train(cfg: TrainConfig) -> CheckpointPath:
     if recurrent:
         log.info(
             "%d training steps in %d episodes, as %d streams of %d-step windows (truncated BPTT); "
-            "%d validation episodes",
+            "%d validation episodes%s",
             sum(train_ds.lengths), len(train_eps), train_ds.n_streams, pcfg.seq_len,
-            len(val_ds.lengths) if val_ds else 0,
+            len(val_ds.lengths), "" if val_eps else " (training files: there is no validation split)",
         )
     else:
         log.info(

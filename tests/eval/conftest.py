@@ -49,3 +49,12 @@ def ckpt_biact(tmp_path_factory, teleop_episodes) -> Path:
 @pytest.fixture(scope="session")
 def ckpt_noforce(tmp_path_factory, teleop_episodes) -> Path:
     return _train(teleop_episodes, tmp_path_factory.mktemp("ckpt") / "noforce", "biact-noforce")
+
+
+@pytest.fixture(scope="session")
+def ckpt_lstm(tmp_path_factory, teleop_episodes) -> Path:
+    """The recurrent lstm baseline, trained for a few truncated-BPTT windows on the recorded episode."""
+    out = tmp_path_factory.mktemp("ckpt") / "lstm"
+    return train(TrainConfig(data=teleop_episodes, out=out, variant="lstm", preset="tiny", steps=3,
+                             image_size=IMAGE, progress=False, val_fraction=0.0,
+                             overrides={"batch_size": 2, "seq_len": 32}))

@@ -197,3 +197,31 @@ def test_force_first_gripper_keeps_the_grip_when_the_predicted_angle_is_off(tmp_
     assert exact > 0.15
     assert plain < 0.3 * exact, (plain, exact)
     assert force_first > 0.4 * exact and force_first > 2.0 * plain, (force_first, plain, exact)
+
+
+def test_recurrent_lstm_runs_closed_loop_in_lockstep(ckpt_lstm, tmp_path) -> None:
+    """The closed-loop LSTM in `biact eval`: one step (one chunk) per 10 ms of sim time, its hidden state
+    started afresh once per episode (at the switch to autonomous, the policy server's rule), the bilateral
+    law executing its rows; the same episode twice is the same episode."""
+    runner = ev.load_runner(ckpt_lstm)
+    assert runner.recurrent and runner.meta["execution"]["replan_s"] == pytest.approx(0.01)
+    cfg = ev.execution_for(runner.meta)
+    assert cfg.schedule.replan_s == pytest.approx(0.01) and cfg.blend_s == 0.0 and cfg.ensemble_m < 0
+    rig = ev.EvalRig("pick_place", "foam_ball", ARM, render_size=(72, 128), chunk_cfg=cfg)
+    try:
+        traces = [{}, {}]
+        results = [rig.run_episode(runner, 1000, label="lstm", max_s=1.0, trace=traces[i]) for i in range(2)]
+    finally:
+        rig.close()
+    for r in results:
+        assert r.recurrent_resets == 1
+        assert 95 <= r.inferences <= 101  # 100 steps in 1 s (the first pause comes one block in)
+        assert r.law == "bilateral" and r.chunks_rejected == {} and r.watchdog_holds == 0
+        assert r.bilateral_ticks > 0.9 * 1000
+    a, b = (np.array(t["follower_pos"]) for t in traces)
+    np.testing.assert_allclose(a, b, atol=1e-9)  # lockstep: the same observations, the same episode
+    # a schedule that would step it at another rate is refused before any episode runs
+    from common.chunk_schedule import ChunkSchedule
+
+    with pytest.raises(BiactError, match="recurrent"):
+        ev.execution_for(runner.meta, schedule=ChunkSchedule(replan_s=0.1))

@@ -131,7 +131,7 @@ def select(out: Path, preset: Any, variants: tuple[str, ...], workers: int, say:
     """Each variant's execution, chosen on the validation seeds of the trained objects with the first
     training seed's checkpoint: the most full successes, the first (prior default) candidate on a tie."""
     from biact.experiments.unimanual.presets import DEMO_OBJECTS
-    from biact.experiments.unimanual.protocol import Ledger, val_seeds, write_json
+    from biact.experiments.unimanual.protocol import Ledger, validation_seeds, write_json
     from biact.experiments.unimanual.trials import TrialGroup, execution_id, run_trials
 
     groups, cands = [], {}
@@ -142,7 +142,7 @@ def select(out: Path, preset: Any, variants: tuple[str, ...], workers: int, say:
         ck = str(_checkpoint(out, v, 0))
         for ex in cands[v]:
             for obj in DEMO_OBJECTS:
-                groups.append(TrialGroup("val", v, 0, ck, obj, True, val_seeds(preset), ex.to_dict(),
+                groups.append(TrialGroup("val", v, 0, ck, obj, True, validation_seeds(preset), ex.to_dict(),
                                          preset.camera_size, preset.max_s,
                                          objects_file=str(objects_file or "")))
     if groups:
@@ -178,7 +178,7 @@ def _selection(out: Path, variants: tuple[str, ...]) -> dict[str, Any]:
 def test(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str], workers: int, say: Any,
          objects_file: Path | None) -> list[dict[str, Any]]:
     from biact.experiments.unimanual.presets import DEMO_OBJECTS
-    from biact.experiments.unimanual.protocol import Ledger, test_seeds
+    from biact.experiments.unimanual.protocol import Ledger, trial_seeds
     from biact.experiments.unimanual.trials import TrialGroup, run_trials
 
     sel = _selection(out, variants)
@@ -188,7 +188,7 @@ def test(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str], 
         for obj in objects:
             for v in variants:
                 groups.append(TrialGroup("test", v, s, str(_checkpoint(out, v, s)), obj, obj in DEMO_OBJECTS,
-                                         test_seeds(preset, s), sel[v]["execution"], preset.camera_size,
+                                         trial_seeds(preset, s), sel[v]["execution"], preset.camera_size,
                                          preset.max_s, objects_file=str(objects_file or ""),
                                          traces=str(out / "traces")))
     say(f"test: {sum(len(g.seeds) for g in groups)} trials ({len(variants)} variants x {preset.train_seeds} "

@@ -65,15 +65,16 @@ PRESETS: dict[str, Preset] = {
             "fast", "tiny", (64, 112), (128, 224), 50,
             steps={"biact": 2000, "biact-noforce": 2000, "lstm": 1500},
             overrides={"lstm": {"batch_size": 8, "seq_len": 50}},
-            candidates={"biact": _ensembling(0.1, 0.3), "biact-noforce": _ensembling(0.1, 0.3)},
+            candidates={"biact": _ensembling(0.1, 0.02), "biact-noforce": _ensembling(0.1, 0.02)},
         ),
         Preset(
             "paper", "paper", (360, 640), (360, 640), 100,
-            steps={"biact": 40000, "biact-noforce": 40000, "lstm": 20000},
-            overrides={"lstm": {"batch_size": 16, "seq_len": 100, "lr": 1e-4, "lr_backbone": 1e-5}},
+            steps={"biact": 40000, "biact-noforce": 40000, "lstm": 10000},
+            # the LSTM sees every 100 Hz frame of its windows: 8 streams x 50 steps x 2 cameras per step
+            overrides={"lstm": {"batch_size": 8, "seq_len": 50, "lr": 1e-4, "lr_backbone": 1e-5}},
             val_trials=20,
-            candidates={"biact": _ensembling(0.1, 0.03, 0.3), "biact-noforce": _ensembling(0.1, 0.03, 0.3)},
-            device="auto", workers=1, max_s=15.0,
+            candidates={"biact": _ensembling(0.1, 0.02, 0.3), "biact-noforce": _ensembling(0.1, 0.02, 0.3)},
+            device="auto", workers=4, max_s=15.0,
         ),
         Preset(
             "smoke", "tiny", (32, 56), (64, 112), 25,

@@ -40,11 +40,11 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def val_seeds(preset: Any) -> list[int]:
+def validation_seeds(preset: Any) -> list[int]:
     return [preset.val_seed0 + i for i in range(preset.val_trials)]
 
 
-def test_seeds(preset: Any, train_seed: int) -> list[int]:
+def trial_seeds(preset: Any, train_seed: int) -> list[int]:
     first = preset.test_seed0 + train_seed * preset.trials
     return [first + i for i in range(preset.trials)]
 

@@ -192,9 +192,9 @@ def markdown(summary: dict[str, Any], variants: Sequence[str], header: str) -> s
             first_of_group = i == 0 or mine[i - 1]["trained"] != c["trained"]
             p = c["paper"]
             paper_txt = "/".join(f"{p[k]:.0f}" for k in ("pick", "move", "place", "total")) if p else "-"
-            dmg = ", ".join(f"{k} {n}" for k, n in c["damage"].items()) or "-"
+            dmg = ", ".join(f"{k} x{n}" for k, n in c["damage"].items()) or "-"
             causes = sorted(c["failures"].items(), key=lambda x: -x[1])
-            fails = ", ".join(f"{k} {n}" for k, n in causes) or "-"
+            fails = ", ".join(f"{k} x{n}" for k, n in causes) or "-"
             lines.append(
                 f"| {MODEL_NAMES.get(v, v) if i == 0 else ''} | {group if first_of_group else ''} | "
                 f"{c['object'].replace('_', ' ')} | {c['total']['n']} | "
@@ -245,8 +245,8 @@ def plot(summary: dict[str, Any], variants: Sequence[str], objects: Sequence[str
             t = c["total"]
             xs.append(x)
             ys.append(t["rate"])
-            err_lo.append(t["rate"] - t["lo"])
-            err_hi.append(t["hi"] - t["rate"])
+            err_lo.append(max(0.0, t["rate"] - t["lo"]))
+            err_hi.append(max(0.0, t["hi"] - t["rate"]))
             if c["paper"]:
                 px.append(x)
                 py.append(c["paper"]["total"])

@@ -106,27 +106,12 @@ def train_all(out: Path, preset: Preset, variants: tuple[str, ...], *, workers: 
     import multiprocessing as mp
 
     try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-            running: dict[Future, TrainJob] = {}
-            queue = list(todo)
-            progress = {j: _step_of(j) for j in todo}
-            bar.update(sum(progress.values()))
-            while queue or running:
-                while queue and len(running) < workers:
-                    j = queue.pop(0)
-                    running[pool.submit(_run_job, j)] = j
-                finished, _ = wait(list(running), timeout=10.0, return_when=FIRST_COMPLETED)
-                for j in running.values():  # the train state is saved at every validation
-                    s = _step_of(j)
-                    bar.update(max(0, s - progress[j]))
-                    progress[j] = max(progress[j], s)
-                for f in finished:
-                    j = running.pop(f)
-                    info = f.result()  # a failed run stops the stage with its error
-                    bar.update(max(0, j.steps - progress[j]))
-                    progress[j] = j.steps
-                    bar.write(f"  {j.label}: done in {info['wall_s'] / 60:.1f} min, best validation loss "
-                              f"{info['best_val_loss']:.4f}")
+        if workers <= 1:  # in this process, one after another (no process start-up: the CI smoke run)
+            for j in todo:
+                before = _step_of(j)
+                _report(bar, j, _run_job(j), j.steps - before)
+        else:
+            _in_workers(todo, workers, bar, mp.get_context("spawn"))
     finally:
         bar.close()
         if env_threads is None:
@@ -135,6 +120,34 @@ def train_all(out: Path, preset: Preset, variants: tuple[str, ...], *, workers: 
             os.environ["OMP_NUM_THREADS"] = env_threads
     say(f"training done in {(time.monotonic() - t0) / 60:.1f} min")
     return every
+
+
+def _report(bar: Any, job: TrainJob, info: dict[str, Any], steps: int) -> None:
+    bar.update(max(0, steps))
+    bar.write(f"  {job.label}: done in {info['wall_s'] / 60:.1f} min, best validation loss "
+              f"{info['best_val_loss']:.4f}")
+
+
+def _in_workers(todo: list[TrainJob], workers: int, bar: Any, ctx: Any) -> None:
+    """The jobs on `workers` processes; the bar follows each job's saved train state."""
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        running: dict[Future, TrainJob] = {}
+        queue = list(todo)
+        progress = {j.label: _step_of(j) for j in todo}
+        bar.update(sum(progress.values()))
+        while queue or running:
+            while queue and len(running) < workers:
+                j = queue.pop(0)
+                running[pool.submit(_run_job, j)] = j
+            finished, _ = wait(list(running), timeout=10.0, return_when=FIRST_COMPLETED)
+            for j in running.values():  # the train state is saved at every validation
+                s = _step_of(j)
+                bar.update(max(0, s - progress[j.label]))
+                progress[j.label] = max(progress[j.label], s)
+            for f in finished:
+                j = running.pop(f)
+                _report(bar, j, f.result(), j.steps - progress[j.label])  # a failed run raises here
+                progress[j.label] = j.steps
 
 
 def _warm_cache(data: Path, preset: Preset) -> None:

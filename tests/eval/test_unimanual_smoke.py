@@ -1,0 +1,57 @@
+"""`biact experiment unimanual --preset smoke`: the whole experiment on a shoestring (one demonstration per
+training object recorded through the live services, three tiny models trained for a few steps, two trials
+per variant on one untrained object, the report), and its resume at the first missing trial. It checks the
+pipeline, never a success rate."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from biact.experiments.unimanual import cli
+from biact.experiments.unimanual.protocol import Ledger
+
+
+def _args(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    cli.add_arguments(p)
+    return p.parse_args(argv)
+
+
+def test_smoke_experiment_runs_end_to_end_and_resumes(tmp_path, capsys) -> None:
+    out = tmp_path / "exp"
+    assert cli.run(_args(["--preset", "smoke", "--out", str(out)])) == 0
+    demos = Ledger(out / "demos.jsonl").read()
+    assert [(d["object"], d["kept"]) for d in demos] == [("foam_ball", True), ("softball", True)]
+    for d in demos:  # written by the recorder service into DIR/demos
+        assert d["file"].endswith(".mcap") and (out / "demos").resolve() in Path(d["file"]).parents
+    for v in ("lstm", "biact-noforce", "biact"):
+        body = json.loads((out / "checkpoints" / v / "seed0" / "config.json").read_text())
+        assert body["variant"] == v and body["recurrent"] == (v == "lstm")
+    trials = Ledger(out / "test_trials.jsonl").read()
+    assert len(trials) == 6 and {t["object"] for t in trials} == {"glue_jar"}
+    assert {t["seed"] for t in trials} == {2000, 2001}  # fresh test seeds, the same for every variant
+    by = {t["variant"]: t for t in trials}
+    assert by["lstm"]["execution"]["replan_s"] == 0.01 and by["lstm"]["recurrent_resets"] == 1
+    assert by["lstm"]["inferences"] > 150  # a step every 10 ms of the 2 s
+    assert by["biact"]["law"] == "bilateral" and by["biact-noforce"]["law"] == "position"
+    assert all(t["start_xy"] and t["trace"] for t in trials)
+    md = (out / "results.md").read_text()
+    assert "Bi-ACT (w/ force)" in md and "80/80/80/80" in md and "Wilson" in md  # the paper's glue-jar row
+    body = json.loads((out / "results.json").read_text())
+    assert body["trials"] == body["expected_trials"] == 6 and body["start_state"]["position_jitter_m"] > 0.015
+    for png in ("results.png", "torque_hardness.png", "torque_consistency.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "== report" in (out / "experiment.log").read_text()
+
+    # resume: a run stopped after its fifth trial does only the sixth
+    lines = (out / "test_trials.jsonl").read_text().splitlines()
+    (out / "test_trials.jsonl").write_text("\n".join(lines[:5]) + "\n")
+    capsys.readouterr()
+    assert cli.run(_args(["--preset", "smoke", "--out", str(out)])) == 0
+    text = capsys.readouterr().out
+    assert "nothing to do" in text  # demonstrations and checkpoints are there
+    again = (out / "test_trials.jsonl").read_text().splitlines()
+    assert again[:5] == lines[:5] and len(again) == 6
+    assert json.loads(again[5])["variant"] == json.loads(lines[5])["variant"]
