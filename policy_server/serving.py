@@ -257,6 +257,7 @@ class PolicyServer:
             for sub in self._subs:
                 if f"/{rs.rig}/" in sub.key:
                     c["invalid"] = c.get("invalid", 0) + sub.counters["invalid"]
+                    c["misplaced"] = c.get("misplaced", 0) + sub.counters["misplaced"]
             stats: dict[str, float] = {
                 "threshold": rs.schedule.threshold, "replan_s": rs.schedule.replan_s,
                 "lockstep": float(rs.lockstep), "chunk_size": float(self.cfg.chunk_size),

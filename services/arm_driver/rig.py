@@ -41,17 +41,9 @@ log = logging.getLogger("biact.arm_driver")
 
 
 def arm_limits(rig: str, arm: str, robot: RobotConfig, chunks: ChunkConfig) -> ArmLimits:
-    """What a chunk for this arm must satisfy (services.arm_driver.safety.check_chunk)."""
-    return ArmLimits(
-        rig=rig,
-        arm=arm,
-        joints=tuple(robot.joints),
-        pos_min=robot.array("pos_min"),
-        pos_max=robot.array("pos_max"),
-        margin=chunks.limit_margin,
-        max_future_ns=int(chunks.max_future_s * 1e9),
-        max_past_ns=int(chunks.max_past_s * 1e9),
-    )
+    """What a chunk for this arm must satisfy (services.arm_driver.safety.check_chunk): every field bounded by
+    the robot config (ArmLimits.for_robot)."""
+    return ArmLimits.for_robot(rig, arm, robot, chunks)
 
 
 def make_pair(index: int, arm: str, rig: RigConfig, robot: RobotConfig, leader: MotorBus, follower: MotorBus,

@@ -3,8 +3,12 @@ anything but MessageError."""
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import math
 import os
+from dataclasses import dataclass
+from typing import Annotated, ClassVar
 
 import msgpack
 import numpy as np
@@ -15,6 +19,7 @@ from hypothesis.extra import numpy as hnp
 
 from common import messages as m
 from common.errors import MessageError
+from common.messages import codec, state_fast
 
 NAMES = st.from_regex(r"[a-z][a-z0-9_]{0,31}", fullmatch=True)
 TEXT = st.text(max_size=40)
@@ -119,20 +124,18 @@ def test_state_block_fast_path_agrees_with_the_generic_path(block):
     # generic field-by-field path does. The fixed layout writes the four envelope ints at full width, so its
     # bytes differ from msgpack's minimal ints, but they must unpack (with any msgpack reader) to the very
     # same map, and every decoder path must read the same message from both encodings.
-    fast_bytes = m._state_bytes_fast(block)
+    fast_bytes = state_fast.encode_bytes(block)
     assert (fast_bytes is None) == bool(block.faults)  # blocks with faults take the generic path
-    generic_bytes = msgpack.packb(m._wire_generic(block), use_bin_type=True)
+    generic_bytes = msgpack.packb(codec.to_wire(block), use_bin_type=True)
     if fast_bytes is not None:
         assert msgpack.unpackb(fast_bytes) == msgpack.unpackb(generic_bytes)
         assert len(fast_bytes) == len(m.encode(block))
-    obj = msgpack.unpackb(generic_bytes)
-    fast, generic = m._state_from_wire_fast(obj), m._from_wire_generic(obj, m.JointStateBlock)
-    assert fast is not None
-    from_bytes = m._state_from_bytes(fast_bytes) if fast_bytes is not None else None
+    generic = codec.from_wire(msgpack.unpackb(generic_bytes), m.JointStateBlock)
+    from_bytes = state_fast.decode_bytes(fast_bytes) if fast_bytes is not None else None
     assert (from_bytes is None) == bool(block.faults)
-    assert m._state_from_bytes(generic_bytes) is None  # minimal-width ints: not the fixed layout
+    assert state_fast.decode_bytes(generic_bytes) is None  # minimal-width ints: not the fixed layout
     for name in block.__dataclass_fields__:
-        assert _same(getattr(fast, name), getattr(generic, name)), name
+        assert _same(getattr(generic, name), getattr(block, name)), name
         assert _same(getattr(m.decode(generic_bytes), name), getattr(generic, name)), name
         if from_bytes is not None:
             assert _same(getattr(from_bytes, name), getattr(generic, name)), name
@@ -168,7 +171,7 @@ def _generic_outcome(data: bytes) -> object:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
         if type(obj) is not dict or obj.get("schema") != m.JointStateBlock.SCHEMA or obj.get("v") != 1:
             return "invalid"
-        return m._from_wire_generic(obj, m.JointStateBlock)
+        return codec.from_wire(obj, m.JointStateBlock)
     except Exception:  # noqa: BLE001 - any failure is "invalid" here
         return "invalid"
 
@@ -215,7 +218,7 @@ def test_state_block_bytes_are_decoded_without_msgpack_and_stay_read_only():
     data = m.encode(_block())
     first = m.decode(data)
     second = m.decode(data)
-    assert m._state_from_bytes(data) is not None  # the fixed-layout path is the one in use
+    assert state_fast.decode_bytes(data) is not None  # the fixed-layout path is the one in use
     for out in (first, second):
         arr = out.follower.i_meas
         assert not arr.flags.writeable and arr.base is data  # a view of the received bytes themselves
@@ -448,6 +451,102 @@ def test_every_schema_is_registered_once():
     assert m.peek_schema(b"\xc1") is None
 
 
+def _reference_messages() -> list[object]:
+    def sig(k: int) -> m.ArmSignals:
+        return m.ArmSignals(**{s: np.arange(6, dtype="<f8").reshape(2, 3) * (i + 1) + k
+                               for i, s in enumerate(m.SIGNALS)})
+
+    return [
+        m.JointStateBlock(seq=7, t_ns=-5, rig="rig1", arm="left", joints=["j1", "j2", "j3"], first_tick=1000,
+                          n=2, mode="teleop", leader=sig(0), follower=sig(100)),
+        m.JointStateBlock(seq=2**64 - 1, t_ns=2**63 - 1, rig="rig1", arm="left", joints=["j1", "j2", "j3"],
+                          first_tick=0, n=2, dt_ns=1, mode="hold", faults=["overload"], leader=sig(1),
+                          follower=sig(2)),
+        m.ActionChunk(seq=1, t_ns=2, rig="rig1", arm="left", joints=["j1", "j2"], model="ckpt", obs_t_ns=3,
+                      t0_ns=4, ref=np.arange(12, dtype="<f4").reshape(2, 3, 2), fields=["pos"]),
+        m.CameraFrame(seq=1, t_ns=2, rig="rig1", camera="top", encoding="raw_rgb8", width=2, height=1,
+                      data=bytes(range(6))),
+        m.Command(seq=3, t_ns=4, rig="rig1", mode="autonomous", arms=["left"], reason="operator"),
+        m.EpisodeEvent(seq=5, t_ns=6, rig="rig1", event="start", episode="ep_0001", task="pick",
+                       meta={"operator": "a", "n": 3, "x": 0.5}),
+        m.Clock(seq=7, t_ns=8, rig="rig1", tick=123456),
+        m.WorldState(seq=9, t_ns=10, rig="rig1", model="3f2a9c", tick=11, qpos=np.arange(4, dtype="<f8")),
+        m.Status(seq=11, t_ns=12, service="arm_driver", rig="rig1", state="running", counters={"invalid": 0},
+                 stats={"period_ms": 1.0}, faults=[]),
+    ]
+
+
+# sha256 of each reference message's bytes as the codec wrote them when the fixed state-block layout landed
+# (commit 5b270b4); the first block is the fixed layout, the faulted one msgpack's minimal-width ints.
+REFERENCE_SHA256 = [
+    (971, "7b293ac1f5cdc9628e6688150222fd548ab03b32b852ecd74d6a67afe0458fe6"),
+    (962, "25dc9c3e06a715943b83325a7f1a77b88d539488ad19bb1892f221d4432112f5"),
+    (203, "a6dcd72becd9a008e45df58b8ac6db8a0dd3044e7d1fd2f90eb5f112ef0e0384"),
+    (106, "ba5731e1c713fa40946e0ab4e5ed79c1126e6573822d94fd69bf177b6e325176"),
+    (88, "6fcb5e90bad844c24b59cd49c9fef87f9769c0aa6baa34ad60bd7ba6c7be9dda"),
+    (119, "3746b483681a5ede311c4d4c380b0024b33b5589bdbfec41f2e4f2af77264830"),
+    (53, "e924663c00fa3bba071318c9dfc6b86f615928fb9e63d83b5b90359ca06c068c"),
+    (130, "36d9ca54dcbdccf31099b5fba3efe8b4d5e0760d71ce1c176761359cac08caf0"),
+    (130, "3ca60cda631864ff48eec5c3743283dc70f2a123149f4a865cca648f58764b8c"),
+]
+
+
+def test_wire_bytes_are_those_of_v1_on_both_state_paths(state_path):
+    # Recordings and other implementations depend on these exact bytes: a change to the codec that moves one
+    # fails here, whichever state-block path runs.
+    for msg, (size, digest) in zip(_reference_messages(), REFERENCE_SHA256, strict=True):
+        data = m.encode(msg)
+        assert (len(data), hashlib.sha256(data).hexdigest()) == (size, digest), type(msg).__name__
+        out = m.decode(data)
+        for name in msg.__dataclass_fields__:
+            assert _same(getattr(out, name), getattr(msg, name)), (type(msg).__name__, name)
+
+
+def test_each_message_is_declared_once_and_its_wire_keys_follow_the_declaration():
+    # The codec's spec is derived from the dataclass: the wire map carries exactly the declared fields, in
+    # declaration order, after schema and v; nothing else lists them.
+    samples = [_block(2, 3), _chunk(), m.Command(rig="r", mode="hold"), m.Clock(rig="r", tick=1),
+               m.EpisodeEvent(rig="r", event="mark", episode="e"), m.Status(service="s", rig="r", state="ok"),
+               m.WorldState(rig="r", model="h", tick=1, qpos=np.zeros(3)),
+               m.CameraFrame(rig="r", camera="c", encoding="png", width=1, height=1, data=b"")]
+    assert {type(s) for s in samples} == set(m.MESSAGE_TYPES)
+    for msg in samples:
+        declared = [f.name for f in dataclasses.fields(msg)]
+        assert list(msgpack.unpackb(m.encode(msg))) == ["schema", "v", *declared]
+        assert [name for name, _ in codec.spec(type(msg)).fields] == declared
+    assert list(msgpack.unpackb(m.encode(_block()))["leader"]) == list(m.SIGNALS)
+
+
+def test_a_declaration_without_a_rule_per_field_or_envelope_first_is_refused():
+    @dataclass(kw_only=True)
+    class NoRule:
+        SCHEMA: ClassVar[str] = "biact.NoRule"
+        VERSION: ClassVar[int] = 1
+        seq: Annotated[int, codec.Int()] = 0
+        t_ns: Annotated[int, codec.Int()] = 0
+        rig: str
+
+    @dataclass(kw_only=True)
+    class EnvelopeLast:
+        SCHEMA: ClassVar[str] = "biact.EnvelopeLast"
+        VERSION: ClassVar[int] = 1
+        rig: Annotated[str, codec.Str(name=True)]
+        seq: Annotated[int, codec.Int()] = 0
+        t_ns: Annotated[int, codec.Int()] = 0
+
+    @dataclass(kw_only=True)
+    class SameSchema:
+        SCHEMA: ClassVar[str] = "biact.Clock"
+        VERSION: ClassVar[int] = 1
+        seq: Annotated[int, codec.Int()] = 0
+        t_ns: Annotated[int, codec.Int()] = 0
+
+    for cls, words in ((NoRule, "NoRule.rig"), (EnvelopeLast, "envelope"), (SameSchema, "already Clock's")):
+        with pytest.raises(TypeError, match=words):
+            codec.register(cls)
+        assert cls not in m.MESSAGE_TYPES and m.SCHEMAS.get(cls.SCHEMA) is not cls
+
+
 def test_state_block_with_non_contiguous_arrays_encodes_like_the_generic_path():
     # The byte-level encoder hands array buffers to bytes.join, which refuses non-contiguous ones: those must
     # still encode (via the generic path, which copies) to the same bytes.
@@ -455,9 +554,9 @@ def test_state_block_with_non_contiguous_arrays_encodes_like_the_generic_path():
     block.leader.vel = np.asfortranarray(block.leader.vel)
     block.follower.tau = np.ascontiguousarray(np.repeat(block.follower.tau, 2, axis=1))[:, ::2]
     assert not block.follower.tau.flags.c_contiguous
-    assert m._state_bytes_fast(block) is None
+    assert state_fast.encode_bytes(block) is None
     data = m.encode(block)
-    assert data == msgpack.packb(m._wire_generic(block), use_bin_type=True)  # the generic path's bytes
+    assert data == msgpack.packb(codec.to_wire(block), use_bin_type=True)  # the generic path's bytes
     out = m.decode(data)
     assert np.array_equal(out.leader.vel, block.leader.vel)
     assert np.array_equal(out.follower.tau, block.follower.tau)
@@ -490,12 +589,12 @@ C_ONLY = pytest.mark.skipif(m._wirefast is None, reason="common._wirefast was no
 @FAST
 @given(state_blocks())
 def test_c_state_codec_agrees_with_the_python_fixed_layout(block):
-    py_bytes = m._state_bytes_fast(block)  # also registers the layout, as encode() does on first use
+    py_bytes = state_fast.encode_bytes(block)  # also registers the layout, as encode() does on first use
     c_bytes = m._wirefast.encode_state(block)
     assert c_bytes == py_bytes  # None for both when the block has faults
     if py_bytes is None:
         return
-    c_block, py_block = m._wirefast.decode_state(py_bytes), m._state_from_bytes(py_bytes)
+    c_block, py_block = m._wirefast.decode_state(py_bytes), state_fast.decode_bytes(py_bytes)
     assert type(c_block) is m.JointStateBlock
     for name in block.__dataclass_fields__:
         assert _same(getattr(c_block, name), getattr(py_block, name)), name
