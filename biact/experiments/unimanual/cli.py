@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variants", default=",".join(VARIANTS), metavar="A,B",
                    help=f"variants to train and test (default {','.join(VARIANTS)})")
     p.add_argument("--workers", type=int, default=None,
-                   help="processes for training and trials (default: the preset's, 2 for fast)")
+                   help="processes for training and for trials (default: the preset's; fast: 2)")
 
 
 class _Log:
@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
             _need_demos(out, preset)
             from biact.experiments.unimanual.training import train_all
 
-            train_all(out, preset, variants, workers=workers, say=say)
+            train_all(out, preset, variants, workers=args.workers or preset.train_workers, say=say)
         elif stage == "select":
             select(out, preset, variants, workers, say, args.objects_file)
         elif stage == "test":

@@ -8,7 +8,8 @@ tuned on the test seeds, the untrained objects, or the table.
   cameras rendered at 128x224 (an exact 2x, which the JPEG decoder's DCT scaling does for free), 50 Hz
   cameras, 2000 steps for each ACT variant and 1500 windows for the LSTM.
 - `paper`: a GPU machine: the paper preset (ACT's defaults: d_model 512, ResNet18, k = 100) at the paper's
-  360x640 and ~100 Hz cameras, ACT's learning rate and a longer schedule.
+  360x640 (50 Hz cameras: the decoded frames of 50 demonstrations at full size fill ~27 GB), ACT's learning
+  rate and a longer schedule, one training run at a time.
 - `smoke`: the CI check that the whole pipeline runs (one demonstration per object, a few steps, one object,
   two trials); its numbers mean nothing.
 """
@@ -51,7 +52,8 @@ class Preset:
     max_s: float = 12.0  # sim seconds after the switch to autonomous before an episode is cut off
     demo_max_s: float = 30.0
     device: str = "cpu"
-    workers: int = 2
+    workers: int = 2  # processes for the trials
+    train_workers: int = 2  # training runs side by side (each holds the decoded demonstrations in memory)
 
     def candidates_for(self, variant: str) -> tuple[Execution, ...]:
         default = RECURRENT_EXECUTION if variant == "lstm" else ACT_EXECUTION
@@ -68,13 +70,13 @@ PRESETS: dict[str, Preset] = {
             candidates={"biact": _ensembling(0.1, 0.02), "biact-noforce": _ensembling(0.1, 0.02)},
         ),
         Preset(
-            "paper", "paper", (360, 640), (360, 640), 100,
+            "paper", "paper", (360, 640), (360, 640), 50,
             steps={"biact": 40000, "biact-noforce": 40000, "lstm": 10000},
             # the LSTM sees every 100 Hz frame of its windows: 8 streams x 50 steps x 2 cameras per step
             overrides={"lstm": {"batch_size": 8, "seq_len": 50, "lr": 1e-4, "lr_backbone": 1e-5}},
             val_trials=20,
             candidates={"biact": _ensembling(0.1, 0.02, 0.3), "biact-noforce": _ensembling(0.1, 0.02, 0.3)},
-            device="auto", workers=4, max_s=15.0,
+            device="auto", workers=4, train_workers=1, max_s=15.0,
         ),
         Preset(
             "smoke", "tiny", (32, 56), (64, 112), 25,
@@ -82,7 +84,7 @@ PRESETS: dict[str, Preset] = {
             overrides={"biact": {"chunk_size": 20}, "biact-noforce": {"chunk_size": 20},
                        "lstm": {"batch_size": 2, "seq_len": 16}},
             demos_per_object=1, train_seeds=1, val_trials=1, trials=2, objects=("glue_jar",), max_s=2.0,
-            workers=1,
+            workers=1, train_workers=1,
         ),
     )
 }
