@@ -8,6 +8,9 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
+
+pytest.importorskip("sim.object_spec", reason="needs the physics object model (branch physics)")
+
 from sim.object_file import BUILTIN_OBJECTS, class_stiffness, parse_objects, register_objects_file
 from sim.objects import OBJECTS
 
