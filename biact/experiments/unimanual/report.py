@@ -153,7 +153,17 @@ def summarize(trials: Sequence[dict[str, Any]], variants: Sequence[str], objects
             comparisons.append({"better": hi, "worse": lo, "n_pairs": len(a), **mcnemar(a, b),
                                 "rate_better": 100.0 * sum(a) / len(a),
                                 "rate_worse": 100.0 * sum(b) / len(b)})
-    return {"cells": cells, "pooled": pooled, "comparisons": comparisons}
+    vs_paper = {}
+    for v in variants:  # ours against the paper's row, object by object (the last goal for biact)
+        mine = [c for c in cells if c["variant"] == v and c["paper"]]
+        if mine:
+            inside = sum(c["total"]["lo"] <= c["paper"]["total"] <= c["total"]["hi"] for c in mine)
+            vs_paper[v] = {"objects": len(mine),
+                           "at_least_paper": sum(c["total"]["rate"] >= c["paper"]["total"] for c in mine),
+                           "paper_inside_interval": inside,
+                           "mean_total": float(np.mean([c["total"]["rate"] for c in mine])),
+                           "paper_mean_total": float(np.mean([c["paper"]["total"] for c in mine]))}
+    return {"cells": cells, "pooled": pooled, "comparisons": comparisons, "vs_paper": vs_paper}
 
 
 def _paired(trials: Sequence[dict[str, Any]], va: str, vb: str, trained: Sequence[str]
@@ -220,6 +230,13 @@ def markdown(summary: dict[str, Any], variants: Sequence[str], header: str) -> s
                 f"{MODEL_NAMES.get(c['worse'], c['worse'])} {c['rate_worse']:.0f} % over {c['n_pairs']} "
                 f"pairs: {c['a_only']} trials only the first solved, {c['b_only']} only the second, "
                 f"p = {c['p']:.3g}")
+    if summary.get("vs_paper"):
+        lines += ["", "Against the paper's rows (Total, object by object):", ""]
+        for v, r in summary["vs_paper"].items():
+            lines.append(f"- {MODEL_NAMES.get(v, v)}: at or above the paper on {r['at_least_paper']} of "
+                         f"{r['objects']} objects, the paper's value inside our 95 % interval on "
+                         f"{r['paper_inside_interval']}; mean Total {r['mean_total']:.0f} % (paper "
+                         f"{r['paper_mean_total']:.0f} %)")
     return "\n".join(lines) + "\n"
 
 
