@@ -63,6 +63,7 @@ class BiActConfig:
     lstm_hidden: int = 512  # lstm variant only
     lstm_layers: int = 2  # lstm variant only
     lstm_keypoints: int = 32  # lstm variant only: spatial-softmax keypoints per camera
+    lstm_residual: bool = True  # lstm: predict a correction to (pos_f, vel_f, -tau_f) (modeling_lstm)
     seq_len: int = 100  # recurrent variants: steps per truncated-BPTT window (the state is carried across)
 
     # --- training ---

@@ -15,6 +15,12 @@ window to window (policy_server.sequences), starting from zeros at the first ste
 it is served: the policy server keeps one hidden state per rig and starts it from zeros when an episode
 starts (policy_server.recurrent).
 
+The head predicts a correction to the follower's own state, not the leader's state from scratch: in
+bilateral control the follower tracks the leader's angle and velocity and feeds back its reaction torque
+with the sign inverted (tau_l = -tau_f), so the next leader state is (pos_f, vel_f, -tau_f) plus what the
+operator is about to do. A residual on that base (`lstm_residual`) is that physics as an inductive bias; the
+network learns only the part that moves the task on.
+
 Spatial soft-argmax keypoints instead of pooled features: global average pooling throws away where things
 are in the image, and where the object is is what the policy must see. Stage 4 of the ResNet is not used: at
 stride 32 a 64x112 frame is a 2x4 map, too coarse to locate anything.
@@ -104,6 +110,20 @@ class LstmPolicy(nn.Module):
     def backbone(self) -> nn.Module | None:
         return self.backbone_
 
+    def _base(self, state_raw: torch.Tensor) -> torch.Tensor:
+        """The bilateral-control guess of the next leader state from the follower's, normalized like the
+        actions: (pos_f, vel_f, -tau_f) per output field; zeros without the residual."""
+        if not self.cfg.lstm_residual:
+            return torch.zeros(*state_raw.shape[:-1], self.cfg.action_dim, device=state_raw.device,
+                               dtype=state_raw.dtype)
+        n_j = len(self.cfg.joints)
+        parts = []
+        for f in self.cfg.out_fields:
+            i = self.cfg.in_fields.index(f)
+            x = state_raw[..., i * n_j:(i + 1) * n_j]
+            parts.append(-x if f == "tau" else x)
+        return self.action_norm.normalize(torch.cat(parts, dim=-1))
+
     def zero_state(self, batch: int, device: torch.device, dtype: torch.dtype = torch.float32) -> Hidden:
         shape = (self.cfg.lstm_layers, batch, self.cfg.lstm_hidden)
         return torch.zeros(shape, device=device, dtype=dtype), torch.zeros(shape, device=device, dtype=dtype)
@@ -157,7 +177,7 @@ class LstmPolicy(nn.Module):
         h0 = batch.get("h0")
         hc: Hidden = (h0, batch["c0"]) if h0 is not None else self.zero_state(b, x.device, x.dtype)
         out, hc = self._run(x, batch["reset"], hc)
-        return self.head(out), hc
+        return self.head(out) + self._base(batch["state"]), hc
 
     def _run(self, x: torch.Tensor, reset: torch.Tensor, hc: Hidden) -> tuple[torch.Tensor, Hidden]:
         """The LSTM over a window, zeroing a stream's state where a new episode starts in it: the window is
@@ -184,7 +204,8 @@ class LstmPolicy(nn.Module):
         x = self._inputs(state_n, feat)[:, None]  # [B, 1, hid]
         hc = hidden if hidden is not None else self.zero_state(b, x.device, x.dtype)
         out, hc = self.lstm(x, hc)
-        return self.action_norm.unnormalize(self.head(out[:, 0]).float()), hc
+        pred = self.head(out[:, 0]) + self._base(state)
+        return self.action_norm.unnormalize(pred.float()), hc
 
     def predict_chunk(self, state: torch.Tensor, images: torch.Tensor | None) -> torch.Tensor:
         """One step from a fresh hidden state, as a chunk [B, k, Da] (the zero-order-hold cushion). The
