@@ -52,8 +52,18 @@ class _Log:
 
     def __call__(self, text: str) -> None:
         print(text, flush=True)
+        self.quiet(text)
+
+    def quiet(self, text: str) -> None:
+        """To the log file only (one line per trial: the terminal has the progress bar)."""
         with open(self.path, "a") as f:
             f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  {text}\n")
+
+    def trial(self, r: dict[str, Any]) -> None:
+        stages = " ".join(f"{k}:{'ok' if r['stages'].get(k) else '--'}" for k in ("pick", "move", "place"))
+        why = f" ({r['failure']})" if r["failure"] and not r["success"] else ""
+        self.quiet(f"{r['stage']} {r['variant']} s{r['train_seed']} {r['object']} seed {r['seed']}: {stages}"
+                   f"{why}; {r['sim_s']:.1f} s sim in {r['wall_s']:.1f} s, {r['inferences']} chunks")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -148,7 +158,8 @@ def select(out: Path, preset: Any, variants: tuple[str, ...], workers: int, say:
     if groups:
         say(f"selection: {sum(len(g.seeds) for g in groups)} validation trials (seeds "
             f"{preset.val_seed0}-{preset.val_seed0 + preset.val_trials - 1}, trained objects only)")
-    records = run_trials(groups, Ledger(out / "val_trials.jsonl"), workers=workers, desc="select")
+    records = run_trials(groups, Ledger(out / "val_trials.jsonl"), workers=workers, desc="select",
+                         on_record=getattr(say, "trial", None))
     chosen: dict[str, Any] = {}
     for v in variants:
         rows = []
@@ -194,7 +205,8 @@ def test(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str], 
     say(f"test: {sum(len(g.seeds) for g in groups)} trials ({len(variants)} variants x {preset.train_seeds} "
         f"training seeds x {len(objects)} objects x {preset.trials} seeds from {preset.test_seed0}), "
         "lockstep")
-    return run_trials(groups, Ledger(out / "test_trials.jsonl"), workers=workers, desc="test")
+    return run_trials(groups, Ledger(out / "test_trials.jsonl"), workers=workers, desc="test",
+                      on_record=getattr(say, "trial", None))
 
 
 def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str], say: Any,

@@ -119,8 +119,12 @@ def record_demos(out: Path, preset: Preset, *, say: Any = print) -> list[dict[st
                         need[obj] -= 1
                         kept[obj].append(rec)
                         bar.update(1)
-                    bar.write(f"  {rec['episode']}: {'kept' if rec['kept'] else 'discarded'} "
-                              f"({rec['sim_s']:.1f} s sim{', ' + rec['failure'] if rec['failure'] else ''})")
+                    why = f", {rec['failure']}" if rec["failure"] else ""
+                    line = (f"  {rec['episode']}: {'kept' if rec['kept'] else 'discarded'} "
+                            f"({rec['sim_s']:.1f} s sim in {rec['wall_s']:.1f} s{why})")
+                    bar.write(line)
+                    if hasattr(say, "quiet"):
+                        say.quiet(line)
                     seed += 1
             time.sleep(1.0)  # the recorder lingers after the last stop for the final mark
         finally:

@@ -109,9 +109,9 @@ def train_all(out: Path, preset: Preset, variants: tuple[str, ...], *, workers: 
         if workers <= 1:  # in this process, one after another (no process start-up: the CI smoke run)
             for j in todo:
                 before = _step_of(j)
-                _report(bar, j, _run_job(j), j.steps - before)
+                _report(bar, j, _run_job(j), j.steps - before, say)
         else:
-            _in_workers(todo, workers, bar, mp.get_context("spawn"))
+            _in_workers(todo, workers, bar, mp.get_context("spawn"), say)
     finally:
         bar.close()
         if env_threads is None:
@@ -122,13 +122,16 @@ def train_all(out: Path, preset: Preset, variants: tuple[str, ...], *, workers: 
     return every
 
 
-def _report(bar: Any, job: TrainJob, info: dict[str, Any], steps: int) -> None:
+def _report(bar: Any, job: TrainJob, info: dict[str, Any], steps: int, say: Any) -> None:
     bar.update(max(0, steps))
-    bar.write(f"  {job.label}: done in {info['wall_s'] / 60:.1f} min, best validation loss "
-              f"{info['best_val_loss']:.4f}")
+    line = (f"  {job.label}: done in {info['wall_s'] / 60:.1f} min, best validation loss "
+            f"{info['best_val_loss']:.4f}")
+    bar.write(line)
+    if hasattr(say, "quiet"):
+        say.quiet(line)
 
 
-def _in_workers(todo: list[TrainJob], workers: int, bar: Any, ctx: Any) -> None:
+def _in_workers(todo: list[TrainJob], workers: int, bar: Any, ctx: Any, say: Any) -> None:
     """The jobs on `workers` processes; the bar follows each job's saved train state."""
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         running: dict[Future, TrainJob] = {}
@@ -146,7 +149,7 @@ def _in_workers(todo: list[TrainJob], workers: int, bar: Any, ctx: Any) -> None:
                 progress[j.label] = max(progress[j.label], s)
             for f in finished:
                 j = running.pop(f)
-                _report(bar, j, f.result(), j.steps - progress[j.label])  # a failed run raises here
+                _report(bar, j, f.result(), j.steps - progress[j.label], say)  # a failed run raises here
                 progress[j.label] = j.steps
 
 
