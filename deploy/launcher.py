@@ -1,4 +1,7 @@
-"""`biact up [sim | --config F --host H]`: the development launcher (DESIGN.md 9).
+"""`biact up [sim | netns | --config F --host H]`: the development launcher (DESIGN.md 9).
+
+`biact up netns --config F` starts both hosts of a two-host file, each in its own network namespace
+(deploy/netns.py), under one launcher.
 
 Starts a host's processes from deploy/process_table.py as children, each in its own session, with its output
 prefixed by its name. A child that exits unexpectedly is restarted with exponential backoff (reset once it
@@ -36,12 +39,20 @@ HEALTHY_AFTER_S = 30.0  # a child that ran this long gets its backoff reset
 STOP_GRACE_S = 5.0
 
 
+def resolve(argv: tuple[str, ...]) -> list[str]:
+    """'biact ...' and 'python ...' run with this install's interpreter."""
+    if argv[0] == "biact":
+        return [sys.executable, "-m", "biact", *argv[1:]]
+    if argv[0] == "python":
+        return [sys.executable, *argv[1:]]
+    return list(argv)
+
+
 def command_line(p: Process) -> list[str]:
-    if p.argv[0] == "biact":
-        return [sys.executable, "-m", "biact", *p.argv[1:]]
-    if p.argv[0] == "python":
-        return [sys.executable, *p.argv[1:]]
-    return list(p.argv)
+    return resolve(p.argv)
+
+
+POST_EXIT_TIMEOUT_S = 20.0
 
 
 @dataclass
@@ -149,10 +160,27 @@ class Launcher:
         if c.pump is not None:
             c.pump.join(timeout=1.0)
         c.popen = None
+        self._post_exit(c, code)
         c.restarts += 1
         c.next_start = now + c.backoff_s
         self._emit("up", f"{c.proc.name} exited with {code}; restart {c.restarts} in {c.backoff_s:.0f} s")
         c.backoff_s = min(BACKOFF_MAX_S, c.backoff_s * 2)
+
+    def _post_exit(self, c: Child, code: int) -> None:
+        """The row's post-exit command (torque off after an arm driver), whatever ended the child."""
+        if not c.proc.post_exit:
+            return
+        argv = resolve(c.proc.post_exit)
+        self._emit("up", f"{c.proc.name} exited ({code}): running {' '.join(argv)}")
+        try:
+            r = subprocess.run(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               stdin=subprocess.DEVNULL, timeout=POST_EXIT_TIMEOUT_S)
+            for line in r.stdout.decode(errors="replace").splitlines():
+                self._emit(c.proc.name, line)
+            if r.returncode != 0:
+                self._emit("up", f"{c.proc.name}: post-exit command failed with {r.returncode}")
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            self._emit("up", f"{c.proc.name}: post-exit command failed: {exc}")
 
     # ---- whole deployment ----
     def run(self, duration_s: float | None = None) -> int:
@@ -184,6 +212,7 @@ class Launcher:
                 self._emit("up", f"{c.proc.name} ignored SIGINT for {STOP_GRACE_S:.0f} s: SIGKILL")
                 self._signal(c, signal.SIGKILL)
                 c.popen.wait()
+            self._post_exit(c, c.popen.returncode)
         for c in self.children:
             if c.pump is not None:
                 c.pump.join(timeout=1.0)
@@ -214,7 +243,9 @@ def select(procs: list[Process], only: str | None, skip: str | None) -> list[Pro
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "target", nargs="?", choices=["sim"], help="'sim': the loopback deployment deploy/sim.toml"
+        "target", nargs="?", choices=["sim", "netns"],
+        help="'sim': the loopback deployment deploy/sim.toml; 'netns': both hosts of --config in their own "
+             "network namespaces joined by a veth pair (root; see the netns options)",
     )
     parser.add_argument("--config", default=None, help="deployment TOML (default: deploy/sim.toml)")
     parser.add_argument(
@@ -230,9 +261,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--dry-run", action="store_true", help="print the processes and their commands, start none"
     )
+    from deploy import netns
+
+    netns.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.target == "netns":
+        from deploy import netns
+
+        return netns.run(args)
+    if args.delay_ms or args.jitter_ms or args.loss or args.make_certs:
+        raise BiactError("--delay-ms, --jitter-ms, --loss and --make-certs go with `biact up netns`")
     config = Path(args.config) if args.config else SIM_DEPLOYMENT
     if args.target == "sim" and args.config:
         raise BiactError(
@@ -244,7 +284,8 @@ def run(args: argparse.Namespace) -> int:
     if args.dry_run:
         for p in procs:
             rt = f" fifo:{p.rt_priority} cpus:{list(p.cores)}" if p.rt_priority else ""
-            print(f"{p.name}: {' '.join(command_line(p))}{rt}")
+            post = f" (after exit: {' '.join(resolve(p.post_exit))})" if p.post_exit else ""
+            print(f"{p.name}: {' '.join(command_line(p))}{rt}{post}")
         return 0
     if not procs:
         raise BiactError(f"host {host!r} of {config} runs no processes")

@@ -2,9 +2,10 @@
 
 One unit per process of deploy/process_table.py, all filled from one template, plus `biact.target` that
 groups them (`systemctl start biact.target`). Services that speak sd_notify get Type=notify with
-WatchdogSec; arm drivers get SCHED_FIFO priority and CPU affinity. Stopping sends SIGINT (the services'
-clean path, which turns torque off) and systemd escalates to SIGKILL after TimeoutStopSec, like the launcher
-does.
+WatchdogSec; arm drivers get SCHED_FIFO priority and CPU affinity, and a row's post-exit command becomes
+ExecStopPost= (systemd runs it after every stop, a crash or a SIGKILL included). Stopping sends SIGINT (the
+services' clean path, which turns torque off) and systemd escalates to SIGKILL after TimeoutStopSec, like
+the launcher does.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ StartLimitBurst=10
 [Service]
 Type={type}
 {notify}ExecStart={exec}
-WorkingDirectory={workdir}
+{post}WorkingDirectory={workdir}
 Environment=PYTHONUNBUFFERED=1
 Restart=on-failure
 RestartSec=1
@@ -83,7 +84,7 @@ def render_unit(p: Process, *, deployment: str, host: str, config: str, python: 
         realtime += f"CPUAffinity={' '.join(str(c) for c in p.cores)}\n"
     notify = ""
     if p.notify:
-        notify = "NotifyAccess=main\nTimeoutStartSec=30\n"
+        notify = f"NotifyAccess=main\nTimeoutStartSec={p.row.start_timeout_s:g}\n"
         if p.watchdog_s:
             notify += f"WatchdogSec={p.watchdog_s:g}\n"
     return _TEMPLATE.format(
@@ -96,6 +97,7 @@ def render_unit(p: Process, *, deployment: str, host: str, config: str, python: 
         type="notify" if p.notify else "simple",
         notify=notify,
         exec=exec_line(p.argv, python),
+        post=f"ExecStopPost={exec_line(p.post_exit, python)}\n" if p.post_exit else "",
         workdir=workdir,
         realtime=realtime,
     )

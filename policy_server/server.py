@@ -8,7 +8,8 @@ serve.toml:
     checkpoint = "runs/ckpt"
     rigs = ["omx"]
     device = "cuda"            # optional: auto | cpu | cuda
-    mode = "auto"              # optional inference mode: auto | eager | bf16 | graph | compile
+    mode = "auto"              # optional inference mode: auto | eager | bf16 | graph | compile |
+                               # onnxruntime | openvino | jit (auto: the fastest installed; inference.py)
     replan_s = 0.1             # optional: a new chunk at least this often (rig time; common.chunk_schedule);
                                #   default: the checkpoint's recommendation (its config.json "execution")
     threshold = 0.5            # optional: ...or when fewer than threshold * k rows are left
@@ -40,6 +41,7 @@ from common.chunk_schedule import ChunkSchedule, parse_schedule
 from common.deployment import host_wake_latency_us, read_deployment, transport_for_host
 from common.entry import standalone_main
 from common.errors import BiactError, ConfigError
+from common.sd_notify import Heartbeat, Notifier
 from common.transport import TransportConfig, open_session
 
 log = logging.getLogger("policy_server")
@@ -152,12 +154,17 @@ def serve(cfg: ServeConfig, stop: threading.Event, ready: threading.Event | None
             max_frame_age_ms=cfg.max_frame_age_ms,
             stall_ms=cfg.stall_ms,
         )
+        notifier = Notifier()
+        heartbeat = Heartbeat(notifier, lambda: not stop.is_set())  # the process and its loop are alive
         try:
             server.start()
             if ready is not None:
                 ready.set()
+            notifier.ready()  # systemd Type=notify / `biact up`: model warm, subscribed, token declared
+            heartbeat.start()
             server.run(stop)
         finally:
+            heartbeat.stop()
             server.close()
 
 
@@ -166,7 +173,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", type=Path, help="checkpoint folder written by `biact train`")
     p.add_argument("--rig", action="append", dest="rigs", help="rig to serve (repeat for several)")
     p.add_argument("--device", help="auto, cpu, cuda (default auto)")
-    p.add_argument("--mode", help="inference mode: auto, eager, bf16, graph, compile (default auto)")
+    p.add_argument("--mode", help="inference mode: auto, eager, bf16, graph, compile, onnxruntime, openvino, "
+                   "jit (default auto: graph on CUDA, the fastest installed exported engine on CPU)")
     p.add_argument("--replan-s", type=float,
                    help="a new chunk at least this often, in rig time (default: the checkpoint's "
                         "recommendation, 0.1 for Bi-ACT, 0.01 for the recurrent lstm; common.chunk_schedule)")
@@ -227,6 +235,7 @@ def from_deployment(raw: dict[str, Any], file: str) -> ServeConfig:
         )
     transport = transport_for_host(raw, host, file, "policy")
     kw = {k: pol[k] for k in POLICY_KEYS[2:] if k in pol}
+    kw.setdefault("rigs", list(raw.get("rigs", {})))  # none named: every rig of the deployment
     # The chunk schedule and the pace are the rig's (the arm driver reads the same tables): one source, so a
     # lockstep world and its server can never disagree on when a chunk is due.
     served = kw.get("rigs", [])

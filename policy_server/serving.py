@@ -262,6 +262,7 @@ class PolicyServer:
                 "threshold": rs.schedule.threshold, "replan_s": rs.schedule.replan_s,
                 "lockstep": float(rs.lockstep), "chunk_size": float(self.cfg.chunk_size),
             }
+            stats[f"engine:{self.runner.engine.mode}"] = 1.0  # which inference engine runs (inference.py)
             if rs.infer_ms:
                 stats["infer_ms_last"] = float(rs.infer_ms[-1])
                 stats["infer_ms_median"] = float(np.median(rs.infer_ms))

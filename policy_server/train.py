@@ -66,6 +66,9 @@ class TrainConfig:
     # decoded episodes (1 kHz signals + resized frames) are cached per file content and load options, so a
     # second run on the same recordings skips the JPEG decoding; None -> default_cache_dir(), False -> off
     cache_dir: Path | None | bool = None
+    # the CVAE noise drawn per sample (from seed, epoch, index) rather than from the process's generator: on
+    # by itself under DDP, so N processes give the losses of one; set it for that one-process reference
+    per_sample_noise: bool = False
 
 
 def default_cache_dir() -> Path:
@@ -426,8 +429,12 @@ def train(cfg: TrainConfig) -> CheckpointPath:
             order = list(sampler)
             for bi in range(s % per_epoch, per_epoch):
                 idx = order[bi * bs : (bi + 1) * bs]
-                if idx:
-                    yield to_torch(train_ds.batch(idx), device), len(idx)
+                if not idx:
+                    break
+                batch = to_torch(train_ds.batch(idx), device)
+                _same_for_any_world(batch, idx, cfg.seed, epoch, pcfg, world, device,
+                                    cfg.per_sample_noise or world > 1)
+                yield batch, len(idx)
             s = (epoch + 1) * per_epoch
 
     def sequence_batches():
@@ -447,6 +454,8 @@ def train(cfg: TrainConfig) -> CheckpointPath:
         for batch, n_samples in batches:
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=is_cuda):
                 loss, parts = model(batch)
+            if world > 1:
+                parts = _mean_over_ranks(parts, device)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             lr_f = lr_factor(pcfg, step, total)
@@ -534,6 +543,36 @@ def _evaluate_sequences(policy: Any, ds: Any, device: str, max_batches: int,
     policy.train()
     policy.final_state = None  # a training window must not inherit the validation streams' state
     return {k: v / max(n_total, 1.0) for k, v in sums.items()}
+def _same_for_any_world(batch: dict[str, Any], idx: list[int], seed: int, epoch: int, pcfg: BiActConfig,
+                        world: int, device: str, per_sample_noise: bool) -> None:
+    """Make a step independent of how its samples are split over processes: with per_sample_noise (on under
+    DDP) the CVAE's noise is drawn per sample (from seed, epoch and the sample's index) instead of from each
+    process's generator, and under DDP
+    the L1 mean divides by the valid steps of the whole global batch (over the world size), so the averaged
+    gradient is the gradient of one process with the combined batch (DistributedSampler deals that batch's
+    samples out round-robin; tests/policy/test_policy_ddp.py checks the losses agree)."""
+    import torch
+
+    latent = int(getattr(pcfg, "latent_dim", 0) or 0)
+    if latent and per_sample_noise:
+        noise = np.stack([np.random.default_rng((seed, epoch, int(i))).standard_normal(latent) for i in idx])
+        batch["latent_noise"] = torch.from_numpy(noise.astype(np.float32)).to(device)
+    if world > 1:
+        steps = (~batch["action_is_pad"]).sum().to(torch.float64)
+        torch.distributed.all_reduce(steps)
+        batch["l1_steps"] = steps / world
+
+
+def _mean_over_ranks(parts: dict[str, float], device: str) -> dict[str, float]:
+    """The loss parts of the global batch: each rank's parts are already normalized by the global count, so
+    their mean over ranks is what one process with the combined batch reports."""
+    import torch
+
+    keys = sorted(parts)
+    t = torch.tensor([parts[k] for k in keys], dtype=torch.float64, device=device)
+    torch.distributed.all_reduce(t)
+    t /= torch.distributed.get_world_size()
+    return dict(zip(keys, t.tolist(), strict=True))
 
 
 def _imagenet_consts():

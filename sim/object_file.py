@@ -147,9 +147,9 @@ def parse_objects(text: str, file: str = "<objects>") -> list[Any]:
     out, names = [], set()
     for i, o in enumerate(objs):
         w = _Where(file, f"object[{i}]")
+        name = w.text(w.table(o, set(o) if isinstance(o, dict) else set()), "name")
+        w = _Where(file, f"object[{i}] ({name})")  # every later error names the object too
         t = w.table(o, _TOP)
-        name = w.text(t, "name")
-        w = _Where(file, f"object[{i}] ({name})")
         if not _NAME.match(name):
             raise w.err("name", f"got {name!r}", "lower-case letters, digits and _, starting with a letter")
         if name in names:

@@ -183,6 +183,8 @@ class EpisodeResult:
     start_xy: list[float] = field(default_factory=list)  # the object's start offset from the pick centre (m)
     start_yaw: float = math.nan  # and its start yaw (rad)
     recurrent_resets: int = 0  # times a recurrent policy's state started afresh (1 per episode: the switch)
+    # what force did to the object (sim.tasks.grasp_physics.GraspRecord): grip force, slip, damage
+    physics: dict[str, float | str] = field(default_factory=dict)
 
 
 class InProcessPolicy:
@@ -425,6 +427,7 @@ class EvalRig:
             grip_tau_true=float(np.median(grip)) if grip else math.nan,
             start_xy=start_xy, start_yaw=float(getattr(task, "start_yaw", math.nan)),
             recurrent_resets=src.boundaries.counters["recurrent_resets"] if src.boundaries is not None else 0,
+            physics=task.physics() if hasattr(task, "physics") else {},
         )
 
 

@@ -9,9 +9,12 @@ flush_interval_s = 0.25        # a chunk closes at least this often: bounds what
 fsync_interval_s = 0.0         # > 0 also forces data to the device this often (power loss); 0 = off
 queue_max_bytes = 268435456    # receive -> writer hand-off; beyond it messages drop (counted, logged)
 queue_max_items = 20000
-foxglove_images = true         # foxglove.CompressedImage (protobuf) copy of each JPEG/PNG frame
-foxglove_image_hz = 0.0        # 0 = every frame; else at most this rate per camera
-foxglove_joint_hz = 100.0      # JSON joint samples for Foxglove's Plot panel; 0 = off, 1000 = every sample
+camera_storage = "foxglove"    # JPEG/PNG frames: "foxglove" = stored once as foxglove.CompressedImage
+                               # (Foxglove shows it, our readers rebuild the CameraFrame); "msgpack" = the
+                               # bytes as received, no image view; "both" = the older layout, both copies
+foxglove_image_hz = 0.0        # "both" only: 0 = a copy of every frame; else at most this rate per camera
+foxglove_joint_hz = 100.0      # biact.JointSample views for Foxglove's Plot panel; 0 = off, 1000 = all
+foxglove_joint_signals = ["pos", "vel", "tau"]  # in the view (+ "i_cmd", "i_meas"; all are in the record)
 robot_configs = []             # TOML files (robot config, gains) copied into each episode's metadata
 notes = ""                     # operator notes written into each episode's metadata
 stop_linger_s = 0.5            # after a stop, marks naming the episode still go in (sim stage results)
@@ -31,6 +34,8 @@ from common.transport import TransportConfig
 
 from .episode_file import COMPRESSIONS
 
+CAMERA_STORAGE = ("foxglove", "msgpack", "both")
+
 
 @dataclass
 class RecorderConfig:
@@ -42,9 +47,10 @@ class RecorderConfig:
     fsync_interval_s: float = 0.0
     queue_max_bytes: int = 256 * 1024 * 1024
     queue_max_items: int = 20000
-    foxglove_images: bool = True
+    camera_storage: str = "foxglove"
     foxglove_image_hz: float = 0.0
     foxglove_joint_hz: float = 100.0
+    foxglove_joint_signals: list[str] = field(default_factory=lambda: ["pos", "vel", "tau"])
     robot_configs: list[str] = field(default_factory=list)
     notes: str = ""
     stop_linger_s: float = 0.5
@@ -75,10 +81,23 @@ class RecorderConfig:
             raise ValueError(f"queue_max_bytes: {self.queue_max_bytes} (allowed: >= 1 MiB)")
         if self.queue_max_items < 16:
             raise ValueError(f"queue_max_items: {self.queue_max_items} (allowed: >= 16)")
+        if self.camera_storage not in CAMERA_STORAGE:
+            allowed = ", ".join(CAMERA_STORAGE)
+            raise ValueError(f"camera_storage: unknown value {self.camera_storage!r} (allowed: {allowed})")
         if self.foxglove_image_hz < 0:
             raise ValueError(f"foxglove_image_hz: {self.foxglove_image_hz} (allowed: >= 0, 0 = every frame)")
         if self.foxglove_joint_hz < 0:
             raise ValueError(f"foxglove_joint_hz: {self.foxglove_joint_hz} (allowed: >= 0, 0 = off)")
+        allowed = ("pos", "vel", "tau", "i_cmd", "i_meas")
+        bad = [x for x in self.foxglove_joint_signals if x not in allowed]
+        if bad or not self.foxglove_joint_signals or len(set(self.foxglove_joint_signals)) != len(
+            self.foxglove_joint_signals
+        ):
+            raise ValueError(
+                f"foxglove_joint_signals: {self.foxglove_joint_signals} (allowed: a non-empty subset of "
+                f"{', '.join(allowed)})"
+            )
+        self.foxglove_joint_signals = [x for x in allowed if x in self.foxglove_joint_signals]
         for p in self.robot_configs:
             if not Path(p).is_file():
                 raise ValueError(f"robot_configs: {p} is not a file (allowed: paths to TOML files)")

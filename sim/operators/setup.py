@@ -56,10 +56,12 @@ SCENES = ("omx", "alpha")
 
 def make_sim_world(robot: str = "omx", pairs: tuple[str, ...] = ("arm",), task_name: str = "",
                    object_name: str | None = None, *, world_seed: int = 0, operator: bool = True,
-                   params: OperatorParams | None = None, scene: Any = None) -> SimWorldSetup:
+                   params: OperatorParams | None = None, scene: Any = None,
+                   sensing: Any = "xm430") -> SimWorldSetup:
     """Scene -> task.build -> SimWorld -> operator. `operator=False` leaves the task unscripted (an
     autonomous-only rig). `scene`: an uncompiled sim.robots Scene to use instead of the robot's standard one
-    (a test rig with a wall in it). Raises ConfigError for a robot or task this simulation does not have."""
+    (a test rig with a wall in it). `sensing` (sim.motor_model.Sensing or its name): how far the plant departs
+    from the controller's model. Raises ConfigError for a robot or task this simulation does not have."""
     from sim.world import SimWorld
 
     if scene is None:
@@ -79,7 +81,7 @@ def make_sim_world(robot: str = "omx", pairs: tuple[str, ...] = ("arm",), task_n
         if getattr(task, "robot", robot) != robot:
             raise ConfigError("--task", "task", f"task {task_name!r} runs on {task.robot!r}, not {robot!r}")
         task.build(scene)
-    world = SimWorld(scene, seed=world_seed)
+    world = SimWorld(scene, seed=world_seed, sensing=sensing)
     op = home = kin = None
     if task is not None and robot == "omx" and task_name == "pick_place":
         # Every episode of this task starts at the same home pose, scripted or autonomous: a policy starts

@@ -167,7 +167,9 @@ def add_gripper(spec: mujoco.MjSpec, wrist: mujoco.MjsBody, n, finger_x: float) 
         j.range = list(LIMITS["gripper"])
         j.limited = mujoco.mjtLimited.mjLIMITED_TRUE
         j.damping = [0.5, 0, 0]
-        j.armature = 0.0 if side == "r" else GRIPPER_ARMATURE / GRIPPER_M_PER_RAD**2
+        # the motor's reflected inertia, half on each finger: the coupled pair moves the same, and each
+        # finger's contacts see a finger of realistic mass (MuJoCo's contact softness uses the diagonal)
+        j.armature = 0.5 * GRIPPER_ARMATURE / GRIPPER_M_PER_RAD**2
         j.frictionloss = 0.0 if side == "r" else FRICTIONLOSS / GRIPPER_M_PER_RAD
         # finger plate behind the pads, then two capsules along the finger (x) one above the other: a groove
         _box(fb, (0.025, sign * 0.008, 0), (0.028, 0.003, 0.012), 0.01, "omx_grey",
@@ -258,6 +260,9 @@ def build_scene(pairs: tuple[str, ...] = ("arm",), *, timestep: float = 0.001, p
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = 10.0
+    # MuJoCo's soft contacts let a held object creep along the fingers under a steady tangential load well
+    # inside the friction cone; the noslip pass removes that creep (a solver artifact, not friction)
+    spec.option.noslip_iterations = 5
     spec.compiler.autolimits = True
     spec.compiler.degree = False  # every angle in this file is in radians
     spec.visual.quality.shadowsize = 0

@@ -4,11 +4,13 @@ a real router + arm driver (sd_notify READY seen by the launcher, state blocks r
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -41,6 +43,7 @@ gpu = "tcp/10.0.0.3:7447"
 [rigs.left]
 host = "robot"
 backend = "dynamixel"
+pedal = "/dev/input/event3"
 [rigs.left.arms.main]
 leader_port = "/dev/ttyUSB0"
 follower_port = "/dev/ttyUSB1"
@@ -83,35 +86,26 @@ def test_process_table_expands_per_host(tmp_path: Path) -> None:
         "arm_driver_right",
         "camera_overhead",
         "recorder",
-        "operator_left",
-        "operator_right",
+        "operator_left",  # the rig with a pedal gets a console service; the other one does not
     }
+    assert robot["operator_left"].argv[-2:] == ("--pedal", "/dev/input/event3")
     assert robot["arm_driver_left"].argv[-2:] == ("--rig", "left")
     assert robot["arm_driver_left"].rt_priority == 90 and robot["arm_driver_left"].cores == (2, 3)
     assert robot["camera_overhead"].rt_priority is None
     gpu = {p.name: p for p in expand(dep, "gpu")}
     assert set(gpu) == {"router", "policy_server"}
-    assert gpu["policy_server"].argv == (
-        "biact",
-        "serve",
-        "--checkpoint",
-        "runs/ckpt/best",
-        "--device",
-        "cuda",
-        "--rig",
-        "left",
-        "--rig",
-        "right",
-        "--connect",
-        "tcp/10.0.0.3:7447",
-    )
+    # the policy server reads the deployment file like every service ([policy], its host's transport)
+    assert gpu["policy_server"].argv == ("biact", "serve", "--config", str(cfg))
     with pytest.raises(ConfigError, match="hosts"):
         expand(dep, "nosuchhost")
-    # a host that opts out of the PM QoS wake-latency hold passes that on to the server's flags
+    # a host that opts out of the PM QoS wake-latency hold passes that on to the server it runs
+    from policy_server.server import from_deployment
+
     gpu_roles = 'roles = ["router", "policy"]'
-    cfg.write_text(TWO_HOSTS.replace(gpu_roles, gpu_roles + "\nwake_latency_us = -1"))
-    gpu = {p.name: p for p in expand(load_deployment(cfg), "gpu")}
-    assert gpu["policy_server"].argv[-2:] == ("--wake-latency-us", "-1")
+    text = TWO_HOSTS.replace(gpu_roles, gpu_roles + "\nwake_latency_us = -1")
+    serve = from_deployment(tomllib.loads(text), "lab.toml")
+    assert serve.wake_latency_us is None and serve.rigs == ["left", "right"]
+    assert serve.transport.connect == ["tcp/127.0.0.1:7447"]  # its own host's router, on loopback
 
 
 @pytest.mark.parametrize("bad", ["-2", "true", '"0"', "2000000"])
@@ -144,7 +138,8 @@ def test_units_carry_services_and_realtime_settings(tmp_path: Path) -> None:
     ):
         assert line in arm.splitlines(), line
     cam = (out / "biact-camera-overhead.service").read_text()
-    assert "Type=simple" in cam and "CPUSchedulingPolicy" not in cam and "Restart=on-failure" in cam
+    assert "Type=notify" in cam and "WatchdogSec=5" in cam and "CPUSchedulingPolicy" not in cam
+    assert "Restart=on-failure" in cam
     router = (out / "biact-router.service").read_text()
     assert "-m deploy.router" in router
     assert "After=network-online.target biact-router.service" in arm
@@ -176,7 +171,7 @@ def test_up_sim_dry_run_lists_the_loopback_deployment() -> None:
     assert str(SIM_DEPLOYMENT) in r.stdout
 
 
-def test_up_starts_router_and_driver_and_stops_cleanly(tmp_path: Path) -> None:
+def test_up_starts_router_and_driver_and_stops_cleanly(tmp_path: Path, listening) -> None:  # noqa: ANN001
     port = _free_port()
     text = SIM_DEPLOYMENT.read_text().replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
     text = text.replace('task = "pick_place"', 'task = ""')  # a bare world starts faster
@@ -209,6 +204,9 @@ def test_up_starts_router_and_driver_and_stops_cleanly(tmp_path: Path) -> None:
             if "arm_driver_omx ready" in line:  # READY=1 over the launcher's NOTIFY_SOCKET
                 break
         assert any("arm_driver_omx ready" in x for x in lines), "".join(lines)
+        # TLS off: the driver is a peer that listens on loopback only (never Zenoh's default tcp/[::]:0)
+        pid = int(re.search(r"started arm_driver_omx \(pid (\d+)\)", "".join(lines)).group(1))
+        assert listening(pid) and all(addr == "127.0.0.1" for addr, _ in listening(pid)), listening(pid)
         # the driver is a peer of the router: a client of the router sees its state blocks
         s = open_session(TransportConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"]))
         try:

@@ -9,8 +9,6 @@ import pytest
 
 from common.errors import ConfigError
 
-pytest.importorskip("sim.object_spec", reason="needs the physics object model (branch physics)")
-
 from sim.object_file import BUILTIN_OBJECTS, class_stiffness, parse_objects, register_objects_file
 from sim.objects import OBJECTS
 
@@ -63,7 +61,9 @@ def test_the_twin_has_the_built_in_objects_values():
     for a, b in zip(twin.parts, glue.parts, strict=True):
         assert a.kind == b.kind and np.allclose(a.size, b.size) and np.allclose(a.pos, b.pos)
         assert a.mass_fraction == pytest.approx(b.mass_fraction)
-    assert twin.contact_parameters() == pytest.approx(glue.contact_parameters())
+    for a, b in zip(twin.contact_parameters(), glue.contact_parameters(), strict=True):
+        assert a == pytest.approx(b)
+    assert twin.friction_coefficients() == pytest.approx(glue.friction_coefficients())
 
 
 def test_a_file_defined_object_behaves_like_its_built_in_twin(tmp_path):
@@ -90,12 +90,15 @@ def test_a_file_defined_object_behaves_like_its_built_in_twin(tmp_path):
 
 
 def _one(body: str) -> str:
+    """One sphere object; `body` adds top-level lines (and tables), replacing a default of the same key."""
+    defaults = {"size_mm": "40", "mass_g": "20", "friction": "0.5"}
+    top = body.split("[", 1)[0]
+    given = {line.split("=", 1)[0].strip() for line in top.splitlines() if "=" in line}
+    kept = "\n".join(f"{k} = {v}" for k, v in defaults.items() if k not in given)
     return f"""
 [[object]]
 name = "thing"
-size_mm = 40
-mass_g = 20
-friction = 0.5
+{kept}
 {body}
 [[object.part]]
 kind = "sphere"
