@@ -9,8 +9,12 @@ import argparse
 import json
 from pathlib import Path
 
+import pytest
+
 from biact.experiments.unimanual import cli
 from biact.experiments.unimanual.protocol import Ledger
+
+pytestmark = pytest.mark.slow  # about a minute and a half: the whole experiment, live services included
 
 
 def _args(argv: list[str]) -> argparse.Namespace:

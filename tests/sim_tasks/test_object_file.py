@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
-
 from sim.object_file import BUILTIN_OBJECTS, class_stiffness, parse_objects, register_objects_file
 from sim.objects import OBJECTS
 
