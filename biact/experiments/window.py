@@ -334,7 +334,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=FIRST_SEED, metavar="S",
                         help=f"first seed (default {FIRST_SEED}, the protocol's test seeds)")
     parser.add_argument("--offsets", default=",".join(f"{o:g}" for o in OFFSETS_MM), metavar="MM,...",
-                        help="width offsets in mm (default -3..3 in 1 mm steps)")
+                        help="width offsets in mm (default -3..3 in 1 mm steps; a list that starts with a "
+                             "minus needs the = form: --offsets=-3,-1)")
     parser.add_argument("--modes", default=",".join(MODES), metavar="M,...",
                         help="execution laws: position, bilateral (default both)")
     parser.add_argument("--jobs", type=int, default=1, metavar="N",

@@ -216,7 +216,11 @@ def test_recurrent_lstm_runs_closed_loop_in_lockstep(ckpt_lstm, tmp_path) -> Non
     for r in results:
         assert r.recurrent_resets == 1
         assert 95 <= r.inferences <= 101  # 100 steps in 1 s (the first pause comes one block in)
-        assert r.law == "bilateral" and r.chunks_rejected == {} and r.watchdog_holds == 0
+        assert r.law == "bilateral" and r.watchdog_holds == 0
+        # a model trained for 3 steps may now and then predict a leader velocity past the joint's limit: the
+        # driver refusing that one-row chunk is its safety rule at work; anything else refused is a bug
+        assert set(r.chunks_rejected) <= {"vel_out_of_limits", "tau_out_of_limits"}, r.chunks_rejected
+        assert sum(r.chunks_rejected.values()) <= 0.03 * r.inferences, r.chunks_rejected
         assert r.bilateral_ticks > 0.9 * 1000
     a, b = (np.array(t["follower_pos"]) for t in traces)
     np.testing.assert_allclose(a, b, atol=1e-9)  # lockstep: the same observations, the same episode

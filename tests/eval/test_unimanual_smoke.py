@@ -13,6 +13,7 @@ import pytest
 
 from biact.experiments.unimanual import cli
 from biact.experiments.unimanual.protocol import Ledger
+from common.errors import ConfigError
 
 pytestmark = pytest.mark.slow  # about a minute and a half: the whole experiment, live services included
 
@@ -59,3 +60,18 @@ def test_smoke_experiment_runs_end_to_end_and_resumes(tmp_path, capsys) -> None:
     again = (out / "test_trials.jsonl").read_text().splitlines()
     assert again[:5] == lines[:5] and len(again) == 6
     assert json.loads(again[5])["variant"] == json.loads(lines[5])["variant"]
+
+
+    # the table pools the training seeds asked for: a trial of training seed 1 in the ledger is left out of a
+    # one-seed report and counted (of twice the trials) in a two-seed one
+    extra = {**json.loads(again[0]), "train_seed": 1}
+    with open(out / "test_trials.jsonl", "a") as f:
+        f.write(json.dumps(extra) + "\n")
+    assert cli.run(_args(["--preset", "smoke", "--out", str(out), "--stages", "report"])) == 0
+    assert json.loads((out / "results.json").read_text())["trials"] == 6
+    assert cli.run(_args(["--preset", "smoke", "--out", str(out), "--stages", "report",
+                          "--train-seeds", "2"])) == 0
+    body = json.loads((out / "results.json").read_text())
+    assert body["trials"] == 7 and body["expected_trials"] == 12
+    with pytest.raises(ConfigError, match="train_seeds"):
+        cli.run(_args(["--preset", "smoke", "--out", str(out), "--train-seeds", "0"]))

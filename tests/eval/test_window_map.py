@@ -15,7 +15,7 @@ from biact.cli import main as biact_main
 
 def test_window_prints_plots_and_resumes(tmp_path: Path, capsys) -> None:  # noqa: ANN001
     out = tmp_path / "window"
-    argv = ["experiment", "window", "--objects", "table_tennis_ball", "--seeds", "1", "--offsets", "-3,-1",
+    argv = ["experiment", "window", "--objects", "table_tennis_ball", "--seeds", "1", "--offsets=-3,-1",
             "--out", str(out)]
     assert biact_main(argv) == 0
     text = capsys.readouterr().out

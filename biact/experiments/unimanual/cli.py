@@ -4,6 +4,7 @@
     biact experiment unimanual --preset fast --stages record,train # just the first two stages
     biact experiment unimanual --preset paper --out runs/paper     # a GPU machine (README)
     biact experiment unimanual --preset fast --objects-file my_objects.toml
+    biact experiment unimanual --preset fast --train-seeds 1       # seed 0 of every variant first, then 3
 
 Stages (see biact.experiments.unimanual): record -> train -> select -> test -> report. Each picks up where a
 stopped run left off (the first missing demonstration, checkpoint or trial), so the same command line run
@@ -14,6 +15,7 @@ results.png the table; DIR/torque_hardness.png and torque_consistency.png the to
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import time
@@ -39,6 +41,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"stages to run, in order (default all: {','.join(STAGES)})")
     p.add_argument("--variants", default=",".join(VARIANTS), metavar="A,B",
                    help=f"variants to train and test (default {','.join(VARIANTS)})")
+    p.add_argument("--train-seeds", type=int, default=None, metavar="N",
+                   help="training seeds 0..N-1 per variant (default: the preset's, 3). It may be run in "
+                        "parts: --train-seeds 1 trains, selects and tests seed 0 of every variant; the same "
+                        "command with 3 later adds seeds 1 and 2 and keeps what is done. The table states "
+                        "the seeds it pooled")
     p.add_argument("--workers", type=int, default=None,
                    help="processes for training and for trials (default: the preset's; fast: 2)")
 
@@ -70,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
     from biact.experiments.unimanual.presets import PRESETS, VARIANTS
 
     preset = PRESETS[args.preset]
+    if getattr(args, "train_seeds", None) is not None:
+        if args.train_seeds < 1:
+            raise ConfigError("--train-seeds", "train_seeds", f"got {args.train_seeds}", ">= 1")
+        preset = dataclasses.replace(preset, train_seeds=args.train_seeds)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
     bad = [s for s in stages if s not in STAGES]
     if bad:
@@ -88,7 +99,8 @@ def run(args: argparse.Namespace) -> int:
     file_objects = _file_objects(args.objects_file)
     objects = _objects(preset, file_objects)
     say(f"biact experiment unimanual --preset {preset.name}: {out}/ ({', '.join(stages)}; variants "
-        f"{', '.join(variants)}; {len(objects)} objects; {workers} worker(s))")
+        f"{', '.join(variants)}; training seeds 0-{preset.train_seeds - 1}; {len(objects)} objects; "
+        f"{workers} worker(s))")
     timings = _Timings(out / "timings.json")
     for stage in stages:
         t = time.monotonic()
@@ -218,7 +230,8 @@ def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str]
     from sim.tasks.pick_place import START_JITTER
 
     trials = [t for t in Ledger(out / "test_trials.jsonl")
-              if t["variant"] in variants and t["object"] in objects]
+              if t["variant"] in variants and t["object"] in objects
+              and int(t["train_seed"]) < preset.train_seeds]
     if not trials:
         raise BiactError(f"{out / 'test_trials.jsonl'}: no test trials yet: run the test stage")
     order = [o for o in DEMO_OBJECTS if o in objects] + [o for o in objects if o not in DEMO_OBJECTS]
