@@ -96,6 +96,7 @@ class ChunkExecutor:
         self.adopted = 0  # chunks taken from the inbox
         self.latest_obs_t_ns = -1  # obs time of the newest adopted chunk
         self._newest: TimedChunk | None = None  # newest chunk received, adopted or not (lockstep uses it)
+        self._refused_obs_t_ns = -1  # observation answered by the newest chunk the safety check refused
         self._last_cover_ns: int | None = None
         self._row = np.zeros((3, n_joints))
         self._acc = np.zeros((3, n_joints))
@@ -118,6 +119,7 @@ class ChunkExecutor:
         self._chunks.clear()
         self.latest_obs_t_ns = -1
         self._newest = None
+        self._refused_obs_t_ns = -1
         self.state = Coverage.EMPTY
         self._last_cover_ns = None
 
@@ -125,10 +127,20 @@ class ChunkExecutor:
         """The newest chunk received since the last reset, adopted or not (any thread)."""
         return self._newest
 
+    def note_refused(self, obs_t_ns: int) -> None:
+        """A chunk for this pair that the safety check refused (any thread). It moves nothing, but it is the
+        server's answer to that observation: a lockstep world goes on (the arm keeps its last plan, then the
+        watchdog holds it) instead of waiting out its timeout for an answer that already came. Otherwise the
+        same state gets the same refused answer, block after block, each after a full timeout."""
+        if obs_t_ns > self._refused_obs_t_ns:
+            self._refused_obs_t_ns = obs_t_ns
+
     def newest_obs_t_ns(self) -> int:
-        """Observation time answered by the newest chunk received, adopted or not (any thread); -1: none."""
+        """Observation time answered by the newest chunk received, adopted, refused or neither (any thread);
+        -1: none."""
         c = self._newest
-        return max(self.latest_obs_t_ns, c.obs_t_ns) if c is not None else self.latest_obs_t_ns
+        t = max(self.latest_obs_t_ns, self._refused_obs_t_ns)
+        return max(t, c.obs_t_ns) if c is not None else t
 
     def pending(self) -> int:
         return len(self._inbox)

@@ -34,6 +34,9 @@ from services.arm_driver.chunk_executor import ChunkExecutor, Coverage, TimedChu
 from services.arm_driver.safety import ArmLimits, check_chunk, check_command_arms
 from services.arm_driver.state_block import StateBlockAccumulator
 
+# refusals of a chunk meant for another arm or rig: not an answer this pair's lockstep world waits for
+NOT_FOR_THIS_PAIR = frozenset({"wrong_arm", "wrong_joints"})
+
 log = logging.getLogger("biact.arm_driver")
 
 # CHUNK_MODES (re-exported here): the modes whose leader reference comes from chunks
@@ -113,6 +116,8 @@ class ArmDriver:
         reason = check_chunk(msg, p.limits, now_ns)
         if reason is None:
             p.executor.submit(TimedChunk.from_message(msg))
+        elif reason not in NOT_FOR_THIS_PAIR:
+            p.executor.note_refused(int(msg.obs_t_ns))
         return reason
 
     # ---- the tick ----

@@ -392,3 +392,32 @@ def test_bimanual_one_world_two_pairs_and_commands_per_arm(tmp_path) -> None:  #
         assert blocks[0][-1][1] == "teleop" and blocks[1][-1][1] == "hold"
     finally:
         s.close()
+
+
+def test_a_refused_chunk_answers_the_lockstep_wait_but_moves_nothing(service) -> None:  # noqa: ANN001
+    """A chunk the safety check refuses is still the server's answer to its observation: a lockstep world goes
+    on (the arm keeps its last plan, then the watchdog holds it) rather than waiting out its timeout, block
+    after block, for the same refused answer. A chunk meant for another arm answers nothing here."""
+    from services.arm_driver.lockstep import answered
+
+    d = service.driver
+    p = d.pairs[0]
+    run_ticks(service, 50)
+    now = d.now_ns
+    n_j = len(p.joints)
+
+    def msg(arm: str, vel: float, obs: int) -> ActionChunk:
+        ref = np.zeros((4, 3, n_j))
+        ref[:, 1, 0] = vel
+        return ActionChunk(rig="omx", arm=arm, joints=list(p.joints), model="m", obs_t_ns=obs, t0_ns=now,
+                           dt_ns=10_000_000, ref=ref, fields=["pos", "vel", "tau"])
+
+    need = now - 5_000_000
+    assert not answered([p], need)
+    assert d.offer_chunk(p, msg("elbow", 0.0, need), now) == "wrong_arm"
+    assert not answered([p], need)
+    assert d.offer_chunk(p, msg(p.name, 1e4, need), now) == "vel_out_of_limits"
+    assert answered([p], need) and p.executor.newest() is None and p.executor.pending() == 0
+    assert not answered([p], need + 1)  # only the observation it answered
+    p.executor.reset()  # a new autonomous stretch forgets it
+    assert not answered([p], need)
