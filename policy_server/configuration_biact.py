@@ -21,8 +21,8 @@ from common.timing import ROW_NS
 from policy_server.variants import VARIANTS, get_variant
 
 PRESETS = ("paper", "tiny")
-# Rows of a recurrent model's chunk: its one-step prediction held for 50 ms, so a late answer in a live
-# deployment leaves the arm on the last command instead of a cut-off; re-planned every row in steady state.
+# Rows of a recurrent model's chunk: its one-step prediction held for this many rows, so a late answer in a
+# live deployment leaves the arm on the last command instead of a cut-off; re-planned every row when steady.
 RECURRENT_CUSHION_ROWS = 5
 LR_SCHEDULES = ("constant", "cosine")
 BACKBONES = ("resnet18",)

@@ -60,8 +60,8 @@ class Execution:
 # ACT's temporal ensembling at one chunk per 0.1 s (m = 0.1 per chunk is ACT's 0.01 per step), as `biact demo`
 # deploys it: without it a tiny k = 100 Bi-ACT executes only the first, most lagging rows of every plan.
 ACT_EXECUTION = Execution(replan_s=0.1, threshold=0.5, blend_s=0.05, ensemble_m=0.1)
-# One row per 10 ms step, held until the next (a zero-order hold, as the bilateral IL controllers run it): no
-# blend (it would smear each step over several) and no ensembling (there is one plan at a time).
+# One row per policy step (ROW_S), held until the next (a zero-order hold, as bilateral IL controllers run
+# it): no blend (it would smear each step over several) and no ensembling (there is one plan at a time).
 RECURRENT_EXECUTION = Execution(replan_s=ROW_S, threshold=0.5, blend_s=0.0, ensemble_m=-1.0)
 
 

@@ -85,10 +85,14 @@ class _Item:
     msg: Any  # the decoded message
 
 
+# How far behind its schedule a message may go out before it counts as late (a few ticks: less is scheduling
+# noise on a loaded host).
+LATE_S = 0.005
+
 @dataclass
 class ReplayReport:
     published: dict[str, int] = field(default_factory=dict)
-    late: int = 0  # messages that went out more than 5 ms after their time
+    late: int = 0  # messages that went out more than LATE_S after their time
     max_late_ms: float = 0.0
     loops: int = 0
     seam: int = 0  # messages of a later pass skipped: same key and time as the previous pass's last
@@ -281,7 +285,7 @@ class EpisodePlayer:
                 if delay > 0:
                     if stop.wait(delay):
                         continue
-                elif delay < -0.005:
+                elif delay < -LATE_S:
                     self.report.late += 1
                     self.report.max_late_ms = max(self.report.max_late_ms, -delay * 1e3)
             if loop == 0 and self.opts.loop:

@@ -115,7 +115,8 @@ class _Hand:
     grasp_tau: float = 0.0
     q_last: np.ndarray = field(default_factory=lambda: np.zeros(6))
     peak_felt: float = 0.0
-    # the joint target on a 5 ms grid (IK at both ends, linear in between): smooth, a fifth of the cost
+    # the joint target on an IK_PERIOD grid (IK at both ends, linear in between): smooth, and IK runs on a
+    # fraction of the ticks
     ik_key: tuple[int, float] = (-1, 0.0)
     ik_q0: np.ndarray = field(default_factory=lambda: np.zeros(6))
     ik_q1: np.ndarray = field(default_factory=lambda: np.zeros(6))

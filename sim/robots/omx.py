@@ -48,7 +48,7 @@ FRICTIONLOSS = 0.03
 DAMPING = 0.02
 GRIPPER_ARMATURE = 0.004  # the gripper motor carries no arm load; a lighter reflected inertia is plausible
 # The gripper's range ends at the rack's mechanical stops, which do not give. MuJoCo's default joint limit is
-# a spring (a 20 ms time constant): a contact that pushes a finger open harder than the gripper's current cap
+# a soft spring (default solref): a contact that pushes a finger open harder than the gripper's current cap
 # can resist (the arm folded onto its own base drives a finger into it) sank it far enough past the limit to
 # read past pos_max, which no controller can prevent. So a hard stop: the shortest time constant MuJoCo keeps
 # stable (two steps at the 1 ms step; its refsafe raises it at coarser steps) and an impedance near 1.
