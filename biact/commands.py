@@ -24,6 +24,7 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec(("sim", "teleop"), "biact.experiments.teleop", "scripted bilateral teleoperation in MuJoCo, in-process at 1 kHz"),
     CommandSpec(("sim", "collect"), "biact.experiments.collect", "scripted teleop episodes written to episode MCAP files (training data)"),
     CommandSpec(("sim", "identify"), "biact.experiments.identify", "identify J_n, friction and gravity in sim and derive gains"),
+    CommandSpec(("sim", "self-collision"), "biact.experiments.self_collision", "where an arm touches itself in MuJoCo, and whether the config's keep-out keeps it out"),
     CommandSpec(("sim", "dxl-emulator"), "sim.dynamixel.cli", "DYNAMIXEL Protocol 2.0 XM430 emulator on a pseudo-terminal"),
     CommandSpec(("arm-driver",), "services.arm_driver.main", "the 1 kHz bilateral loop for one or more leader/follower pairs"),
     CommandSpec(("calibrate",), "services.arm_driver.calibrate", "interactive homing and direction calibration of a real arm"),
@@ -57,7 +58,7 @@ COMMANDS: tuple[CommandSpec, ...] = (
 )
 
 GROUP_HELP = {
-    "sim": "simulation tools: teleop, collection to MCAP, identification, DYNAMIXEL emulator",
+    "sim": "simulation tools: teleop, collection to MCAP, identification, self-collision map, DYNAMIXEL emulator",
     "deploy": "deployment files: systemd units",
     "export": "episode MCAP files into other tools' formats: LeRobot",
     "bench": "benchmarks that print figures (never tests)",

@@ -1,13 +1,15 @@
 """Checks that decide whether an incoming message may ever reach the controller (DESIGN.md 5 "Safety", 11).
 
-The controller's own limiter (joint walls with a braking envelope, velocity and current caps) is the last word
-on every current sent; nothing here overrides it. This module is the gate in front of it: a chunk that is
-non-finite, has the wrong joints or shape, asks for positions past the joint limits, velocities past the
-joints' vel_limit or torques past what the motors give at their current limit (K_t * current_limit), or is
-stamped absurdly far from now is rejected and counted by reason, never applied. Every field of a chunk that
-carries meaning is bounded (a position-only chunk's vel and tau rows carry none): a chunk whose positions
-were fine but whose velocity and torque references were 1e4 used to be accepted and drove the arm past its
-limits at full current. Pure functions over plain data so they are tested without Zenoh.
+The controller's own limiter (joint walls with a braking envelope, the self-collision keep-out, velocity and
+current caps) is the last word on every current sent; nothing here overrides it. This module is the gate in
+front of it: a chunk that is non-finite, has the wrong joints or shape, asks for positions past the joint
+limits or inside the robot's self-collision keep-out (the arm folded onto itself, control/limits.py),
+velocities past the joints' vel_limit or torques past what the motors give at their current limit (K_t *
+current_limit), or is stamped absurdly far from now is rejected and counted by reason, never applied. Every
+field of a chunk that carries meaning is bounded (a position-only chunk's vel and tau rows carry none): a
+chunk whose positions were fine but whose velocity and torque references were 1e4 used to be accepted and
+drove the arm past its limits at full current. Pure functions over plain data so they are tested without
+Zenoh.
 """
 
 from __future__ import annotations
@@ -38,6 +40,10 @@ class ArmLimits:
     max_past_ns: int = 10_000_000_000  # chunk ending this long before now is absurd
     vel_max: np.ndarray | None = None  # [J] rad/s a velocity reference may reach (None: not checked)
     tau_max: np.ndarray | None = None  # [J] N*m a torque reference may reach
+    # self-collision keep-out (RobotConfig.keepout_planes): unit normals [K, J] and offsets [K]; a position
+    # row with normals @ pos > offsets + margin lies inside it (None: no keep-out)
+    keepout_normals: np.ndarray | None = None
+    keepout_offsets: np.ndarray | None = None
 
     @classmethod
     def for_robot(cls, rig: str, arm: str, robot: Any, chunks: Any) -> ArmLimits:
@@ -56,7 +62,16 @@ class ArmLimits:
             max_past_ns=int(chunks.max_past_s * 1e9),
             vel_max=robot.array("vel_limit") * slack,
             tau_max=robot.array("k_t") * robot.array("current_limit") * slack,
+            **_keepout(robot),
         )
+
+
+def _keepout(robot: Any) -> dict[str, np.ndarray]:
+    planes = getattr(robot, "keepout_planes", None)
+    if planes is None or not robot.keepout:
+        return {}
+    normals, offsets = planes()
+    return {"keepout_normals": normals, "keepout_offsets": offsets}
 
 
 def check_chunk(msg, lim: ArmLimits, now_ns: int) -> str | None:
@@ -84,6 +99,12 @@ def check_chunk(msg, lim: ArmLimits, now_ns: int) -> str | None:
     pos = ref[:, 0, :]
     if (pos < lim.pos_min - lim.margin).any() or (pos > lim.pos_max + lim.margin).any():
         return "out_of_limits"
+    # the same margin past a keep-out plane as past a joint limit: the limiter holds the follower out of it
+    # whatever the chunk says, but a policy that asks to fold the arm into itself is wrong, not noisy
+    if lim.keepout_normals is not None:
+        past = pos @ lim.keepout_normals.T - lim.keepout_offsets  # [K rows, planes] rad past each plane
+        if (past > lim.margin).any():
+            return "self_collision"
     # A position-only chunk's vel and tau rows carry no meaning (the executor derives its velocity from the
     # path). Its path speed is not bounded here: a jittery model would lose whole chunks to it, and the
     # controller's limiter holds the follower within its limits and near vel_limit against any path.

@@ -1,7 +1,7 @@
 """The compiled controller tick (control/_pairfast.c via fast.py) against the numpy reference (pair.py): the
 same outputs and estimates within 1e-12 over 10 s of 1 kHz ticks in every mode, mode changes and blends,
-variable dt, walls and over-speed included; no allocation per tick; and the numpy path chosen (and said so)
-where the extension is absent or switched off."""
+variable dt, walls, keep-out planes and over-speed included; no allocation per tick; and the numpy path chosen
+(and said so) where the extension is absent or switched off."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ import pytest
 
 from services.arm_driver.control import MODES, PairController, load_robot_config
 from services.arm_driver.control import fast as fast_mod
+from services.arm_driver.control.config import KeepoutPlane
 
 pytestmark = pytest.mark.skipif(fast_mod._pairfast is None, reason="the C extension is not built here")
 
@@ -61,17 +62,21 @@ def _compare(c, ref, what: str) -> float:  # noqa: ANN001
                        ("tau", c.obs.tau_res, ref.obs.tau_res), ("tau_dis", c.obs.tau_dis, ref.obs.tau_dis),
                        ("tau_m", c.obs.tau_m, ref.obs.tau_m), ("tau_ref", c.tau_ref, ref.tau_ref),
                        ("active", c.limiter.active, ref.limiter.active),
-                       ("braking", c.limiter.braking, ref.limiter.braking)):
-        err = float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b))))
+                       ("braking", c.limiter.braking, ref.limiter.braking),
+                       ("plane_dist", c.limiter.plane_dist, ref.limiter.plane_dist),
+                       ("plane_speed", c.limiter.plane_speed, ref.limiter.plane_speed),
+                       ("plane_active", c.limiter.plane_active, ref.limiter.plane_active),
+                       ("plane_braking", c.limiter.plane_braking, ref.limiter.plane_braking)):
+        err = float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b)), initial=0.0))  # no planes: empty
         assert err <= TOL, f"{what}: {name} differs by {err:.3g} (c {a}, numpy {b})"
         worst = max(worst, err)
     return worst
 
 
-def _run(cfg, ticks: int, seed: int, switch_every: int) -> tuple[float, set[str], int]:  # noqa: ANN001
+def _run(cfg, ticks: int, seed: int, switch_every: int) -> tuple[float, set[str], int, int]:  # noqa: ANN001
     c, ref = _pair(cfg)
     rng = np.random.default_rng(seed + 1)
-    seen, worst, walls, brakes = set(), 0.0, 0, 0
+    seen, worst, walls, brakes, planes = set(), 0.0, 0, 0, 0
     for k, (lp, lc, fp, fc, dt) in enumerate(_states(cfg, ticks, seed)):
         if k % switch_every == 0:
             mode, pos_only = SCHEDULE[(k // switch_every) % len(SCHEDULE)]
@@ -92,9 +97,25 @@ def _run(cfg, ticks: int, seed: int, switch_every: int) -> tuple[float, set[str]
         worst = max(worst, _compare(c, ref, f"tick {k}, {c.mode}"))
         walls += int(c.limiter.active.any())
         brakes += int(c.limiter.braking.any())
+        planes += int(c.limiter.plane_active.any())
     assert c.ticks == ref.ticks
     assert brakes > 20, f"only {brakes} ticks braked on the envelope: the limiter went untested"
-    return worst, seen, walls
+    return worst, seen, walls, planes
+
+
+def _with_crossing_planes(cfg):  # noqa: ANN001, ANN202
+    """cfg with, besides its own keep-out planes, two that the random walk of _states crosses often: one
+    through the middle of the box over three joints, one near the upper corner of two (where it meets their
+    joint walls)."""
+    lo, hi = cfg.array("pos_min"), cfg.array("pos_max")
+    mid, half = (lo + hi) / 2, (hi - lo) / 2
+    j = cfg.joints
+    a1 = ((j[1], 1.0), (j[2], -0.5), (j[3], 0.8))
+    b1 = sum(c * mid[j.index(n)] for n, c in a1) + 0.2
+    a2 = ((j[2], 1.0 / half[2]), (j[3], 1.0 / half[3]))
+    b2 = sum(c * mid[j.index(n)] for n, c in a2) + 1.4
+    extra = (KeepoutPlane("test_middle", a1, b1), KeepoutPlane("test_corner", a2, b2))
+    return dataclasses.replace(cfg, keepout=cfg.keepout + extra)
 
 
 @pytest.mark.parametrize("robot", ["omx", "alpha"])
@@ -102,15 +123,23 @@ def test_compiled_tick_matches_numpy_over_10s_in_every_mode(robot):
     cfg = load_robot_config(robot)
     cfg = dataclasses.replace(cfg, gains=tuple(dataclasses.replace(g, auto_band=0.05, auto_soft=0.3)
                                                if j == cfg.n - 1 else g for j, g in enumerate(cfg.gains)))
-    worst, seen, walls = _run(cfg, 10_000, seed=3, switch_every=400)  # 10 s at 1 kHz; blends of 50 ms
+    cfg = _with_crossing_planes(cfg)
+    worst, seen, walls, planes = _run(cfg, 10_000, seed=3, switch_every=400)  # 10 s at 1 kHz; blends of 50 ms
     assert seen == set(MODES), f"schedule missed {set(MODES) - seen}"
     assert walls > 100, f"only {walls} ticks reached a wall or the speed limit: the limiter went untested"
-    print(f"{robot}: worst relative difference {worst:.2e} over 10000 ticks")
+    assert planes > 100, f"only {planes} ticks reached a keep-out plane: the keep-out went untested"
+    print(f"{robot}: worst relative difference {worst:.2e} over 10000 ticks, {planes} at a keep-out plane")
+
+
+def test_compiled_tick_matches_numpy_with_no_keepout_planes():
+    cfg = dataclasses.replace(load_robot_config("omx"), keepout=())
+    worst, seen, _, planes = _run(cfg, 3_000, seed=4, switch_every=250)
+    assert planes == 0 and worst <= TOL and {"teleop", "autonomous", "hold"} <= seen
 
 
 def test_compiled_tick_matches_numpy_with_model_compensation():
-    cfg = dataclasses.replace(load_robot_config("omx"), compensation="model")
-    worst, seen, _ = _run(cfg, 2_000, seed=5, switch_every=150)
+    cfg = _with_crossing_planes(dataclasses.replace(load_robot_config("omx"), compensation="model"))
+    worst, seen, _, _ = _run(cfg, 2_000, seed=5, switch_every=150)
     assert {"teleop", "autonomous", "hold", "replay", "unilateral", "estop", "idle"} <= seen
     assert worst <= TOL
 

@@ -4,6 +4,7 @@ and the current cap that the worst law cannot drive past its limit."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tracemalloc
 
@@ -15,7 +16,9 @@ from services.arm_driver.control import JointLimiter, load_robot_config
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_robot_config("omx")
+    # the joint walls alone: the keep-out planes (tests/control/test_keepout.py) would act too where these
+    # tests put several joints at their limits at once
+    return dataclasses.replace(load_robot_config("omx"), keepout=())
 
 
 def reference(cfg, pos: float, vel: float, desired: float, j: int) -> float:  # noqa: ANN001

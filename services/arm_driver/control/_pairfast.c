@@ -38,14 +38,22 @@ enum { C_NONE, C_DOB, C_GRAV };
     X(inv_eps, 2) X(lim_mid, 2) X(lim_half, 2) X(tau_cap, 2) X(two_a_brake, 2) X(vel_limit, 2)                \
     X(current_limit, 2) X(active, 2) X(braking, 2)
 
+/* The keep-out planes' buffers (limits.JointLimiter): per row and plane ([2, K]) or per plane and joint ([K, n]). */
+#define PLANE_BUFFERS(X)                                                                                     \
+    X(plane_off, 2) X(plane_two_a, 2) X(plane_dist, 2) X(plane_speed, 2) X(plane_active, 2)                   \
+    X(plane_braking, 2) X(normals, 0) X(plane_sign, 0) X(plane_brake, 0)
+
 #define DECL(name, rows) double *name;
 #define COUNT(name, rows) +1
-#define N_BUFFERS (0 BUFFERS(COUNT))
+#define N_BUFFERS (0 BUFFERS(COUNT) PLANE_BUFFERS(COUNT))
+#define MAX_PLANES 16
 
 typedef struct {
     PyObject_HEAD
     int n;
+    int n_planes; /* keep-out planes, 0..MAX_PLANES */
     BUFFERS(DECL)
+    PLANE_BUFFERS(DECL)
     double *momentum; /* NULL: the RFOB uses J_n * g * v (parametric model) */
     Py_buffer views[N_BUFFERS + 1];
     int n_views;
@@ -216,30 +224,80 @@ static void law(Kernel *k) {
 
 /* -- limiter (limits.JointLimiter): kept as one function so a change there ports here in one place ----------
  * limits.py's module docstring has the equations (walls the law cannot push through, the braking envelope,
- * over-speed); this is the same arithmetic per element. numpy takes its full path for every joint when any
- * joint needs it; for a joint that does not (outside its walls, under vel_limit, inside the envelope) that
- * path adds exact zeros, so skipping such a joint here gives the same numbers. */
+ * over-speed, the keep-out planes); this is the same arithmetic per element, in numpy's order: over-speed
+ * fade, keep-out fade, joint walls and the over-speed damper, keep-out spring, damper and braking. numpy takes
+ * its full path for every joint and plane when any of them needs it; for a joint or a (row, plane) that does
+ * not (outside its walls, under vel_limit, inside the envelope) that path adds exact zeros, so skipping it
+ * here gives the same numbers. */
 static void limiter_enforce(Kernel *k, double *desired) {
     const double margin = k->wall_margin, inv_band = k->inv_band;
-    for (int x = 0; x < 2 * k->n; x++) {
+    const int n = k->n, np_ = k->n_planes;
+    unsigned char need[128];
+    /* over-speed fade of the joints that need the full path */
+    for (int x = 0; x < 2 * n; x++) {
         const double v = k->vel[x], c = k->pos[x] - k->lim_mid[x];
         const double d = k->lim_half[x] - fabs(c); /* distance to the nearest hard limit */
         const double ov = fabs(v) - k->vel_limit[x];
-        const double need = np_max(np_max(v * v - k->two_a_brake[x] * d, ov), margin - d);
-        if (!(need > 0.0)) {
+        need[x] = np_max(np_max(v * v - k->two_a_brake[x] * d, ov), margin - d) > 0.0;
+        if (!need[x]) continue;
+        /* over-speed: the law's push along the motion fades out past vel_limit */
+        const double keep = np_min(np_max(ov * inv_band, 0.0), 1.0);
+        const double sv = np_sign(v);
+        desired[x] -= np_max(sv * desired[x], 0.0) * keep * sv;
+    }
+    /* keep-out planes: distance and speed along each normal; for those that need it, the fade of every
+     * joint's push toward the plane */
+    double pen_of[2 * MAX_PLANES], wall_of[2 * MAX_PLANES];
+    unsigned char pneed[2 * MAX_PLANES];
+    for (int r = 0; r < 2; r++) {
+        const double *p = k->pos + r * n, *v = k->vel + r * n;
+        double *dr = desired + r * n;
+        for (int q = 0; q < np_; q++) {
+            const int y = r * np_ + q;
+            const double *nq = k->normals + q * n, *sq = k->plane_sign + q * n;
+            double dot = 0.0, spd = 0.0;
+            for (int j = 0; j < n; j++) dot += p[j] * nq[j];
+            for (int j = 0; j < n; j++) spd += v[j] * nq[j];
+            const double d = k->plane_off[y] - dot;
+            k->plane_dist[y] = d;
+            k->plane_speed[y] = spd;
+            pneed[y] = np_max(spd * spd - k->plane_two_a[y] * d, margin - d) > 0.0;
+            if (!pneed[y]) {
+                k->plane_active[y] = 0.0;
+                k->plane_braking[y] = 0.0;
+                continue;
+            }
+            const double pen = np_max(margin - d, 0.0), in_wall = np_sign(pen);
+            double keep = np_max(pen * (-1.0 / margin) + 1.0, 0.0);
+            const double t = sqrt(np_max(d, 0.0) * k->plane_two_a[y]);
+            const double over = np_min(np_max((spd - t) * inv_band, 0.0), 1.0);
+            k->plane_braking[y] = over;
+            keep *= 1.0 - over;
+            keep -= 1.0;
+            k->plane_active[y] = np_max(in_wall, np_sign(over));
+            pen_of[y] = pen, wall_of[y] = in_wall;
+            for (int j = 0; j < n; j++) {
+                double tin = np_max(sq[j] * dr[j], 0.0);
+                tin *= keep;
+                tin *= sq[j];
+                dr[j] += tin;
+            }
+        }
+    }
+    /* joint walls */
+    for (int x = 0; x < 2 * k->n; x++) {
+        if (!need[x]) {
             k->active[x] = 0.0;
             k->braking[x] = 0.0;
             continue;
         }
-        /* over-speed: the law's push along the motion fades out past vel_limit */
-        double keep = np_min(np_max(ov * inv_band, 0.0), 1.0);
-        const double sv = np_sign(v);
-        desired[x] -= np_max(sv * desired[x], 0.0) * keep * sv;
+        const double v = k->vel[x], c = k->pos[x] - k->lim_mid[x];
+        const double d = k->lim_half[x] - fabs(c);
         /* nearest limit's direction, depth into its soft wall, the fraction of the law kept */
         const double s = np_sign(c);
         const double pen = np_max(margin - d, 0.0);
         const double in_wall = np_sign(pen);
-        keep = np_max(pen * (-1.0 / margin) + 1.0, 0.0);
+        double keep = np_max(pen * (-1.0 / margin) + 1.0, 0.0);
         /* braking envelope */
         double t = sqrt(np_max(d, 0.0) * k->two_a_brake[x]);
         const double over = np_min(np_max((s * v - t) * inv_band, 0.0), 1.0);
@@ -255,6 +313,19 @@ static void limiter_enforce(Kernel *k, double *desired) {
         t = np_max(fabs(v) - k->vel_limit[x], 0.0);
         k->active[x] = np_max(np_max(in_wall, np_sign(t)), np_sign(over));
         desired[x] += copysign(t, v) * -k->vel_damping;
+    }
+    /* keep-out spring and damper along each normal, full braking of every joint a plane bounds */
+    for (int r = 0; r < 2; r++) {
+        double *dr = desired + r * n;
+        for (int q = 0; q < np_; q++) {
+            const int y = r * np_ + q;
+            if (!pneed[y]) continue;
+            const double *nq = k->normals + q * n, *bq = k->plane_brake + q * n;
+            const double push = pen_of[y] * k->wall_kp + k->plane_speed[y] * k->wall_kd * wall_of[y];
+            const double over = k->plane_braking[y];
+            for (int j = 0; j < n; j++) dr[j] -= push * nq[j];
+            for (int j = 0; j < n; j++) dr[j] -= over * bq[j];
+        }
     }
 }
 
@@ -458,6 +529,21 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kwds) {
 #define TAKE(name, rows)                                                                                         \
     if (take_buffer(k, bufs, #name, (rows) ? (Py_ssize_t)(rows) * n : (Py_ssize_t)n * n, &k->name) < 0) return -1;
     BUFFERS(TAKE)
+#undef TAKE
+    PyObject *planes = PyDict_GetItemString(params, "n_planes");
+    if (!planes) {
+        PyErr_SetString(PyExc_KeyError, "param n_planes missing");
+        return -1;
+    }
+    k->n_planes = (int)PyLong_AsLong(planes);
+    if (PyErr_Occurred()) return -1;
+    if (k->n_planes < 0 || k->n_planes > MAX_PLANES) {
+        PyErr_Format(PyExc_ValueError, "n_planes must be in 0..%d", MAX_PLANES);
+        return -1;
+    }
+#define TAKE(name, rows)                                                                                         \
+    if (take_buffer(k, bufs, #name, (Py_ssize_t)k->n_planes * ((rows) ? (rows) : n), &k->name) < 0) return -1;
+    PLANE_BUFFERS(TAKE)
 #undef TAKE
     k->momentum = NULL;
     if (PyDict_GetItemString(bufs, "momentum") && take_buffer(k, bufs, "momentum", 2 * n, &k->momentum) < 0)

@@ -12,6 +12,10 @@ deployment may point at its own copy by path. Layout:
     [gravity]    chain (pitch joints, base first), cos, sin, offset: the parametric gravity model
                  tau_j = sum_{k in chain, k >= j} cos[k]*cos(phi_k) + sin[k]*sin(phi_k),
                  phi_k = sum_{i in chain, i <= k} q_i
+    [[keepout]]  self-collision keep-out planes, any number (none: no keep-out): name, a (an inline table
+                 joint -> coefficient), b (rad): the allowed side is sum_j a[j]*q_j <= b. The limiter holds
+                 each plane as it holds a joint limit (control/limits.py) and the chunk gate rejects positions
+                 past one (safety.py); `biact sim self-collision` checks them against the arm's model.
 
 Every error names the file, the field and what is allowed (common.errors.ConfigError).
 """
@@ -79,6 +83,15 @@ class GravityConfig:
     sin: tuple[float, ...] = ()
 
 
+@dataclass(frozen=True)
+class KeepoutPlane:
+    """One self-collision keep-out plane: the allowed side is sum_j a[j] * q_j <= b (motor space, rad)."""
+
+    name: str
+    a: tuple[tuple[str, float], ...]  # (joint, coefficient) pairs, in the file's order
+    b: float
+
+
 @dataclass
 class RobotConfig:
     name: str
@@ -86,6 +99,7 @@ class RobotConfig:
     gains: tuple[JointGains, ...]
     walls: WallConfig = field(default_factory=WallConfig)
     gravity: GravityConfig = field(default_factory=GravityConfig)
+    keepout: tuple[KeepoutPlane, ...] = ()
     blend_s: float = 0.05  # mode-change blend window, s
     dt_max: float = 0.01  # the filters clamp a measured dt to this (a missed tick never destabilizes them)
     compensation: str = "parametric"
@@ -100,6 +114,19 @@ class RobotConfig:
     def array(self, name: str) -> np.ndarray:
         """One JointGains field as a float64 [J] array, in joint order."""
         return np.array([getattr(g, name) for g in self.gains], dtype=np.float64)
+
+    def keepout_planes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(normals [K, J], offsets [K]) of the keep-out planes scaled to unit normals: the allowed side is
+        normals @ q <= offsets, and offsets - normals @ q is the distance (rad) to a plane."""
+        normals = np.zeros((len(self.keepout), self.n))
+        offsets = np.zeros(len(self.keepout))
+        for k, plane in enumerate(self.keepout):
+            for joint, coef in plane.a:
+                normals[k, self.joints.index(joint)] = coef
+            norm = float(np.linalg.norm(normals[k]))
+            normals[k] /= norm
+            offsets[k] = plane.b / norm
+        return normals, offsets
 
     def gravity_matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(A, B, c, s) so that phi = q @ A, tau = (c*cos(phi) + s*sin(phi)) @ B is the parametric gravity."""
@@ -133,6 +160,43 @@ def _typed(file: str, where: str, cls: type, raw: dict) -> object:
             value = tuple(value)
         kwargs[key] = value
     return cls(**kwargs)
+
+
+def _keepout(file: str, raw: object, joints: tuple[str, ...]) -> tuple[KeepoutPlane, ...]:
+    """The [[keepout]] planes of a config file, each checked: a name, known joints with finite coefficients
+    (not all zero) and a finite b."""
+    if not isinstance(raw, list) or not all(isinstance(p, dict) for p in raw):
+        raise ConfigError(file, "keepout", "expected an array of tables ([[keepout]])")
+    planes, names = [], set()
+    for k, p in enumerate(raw):
+        where = f"keepout[{k}]"
+        for key in p:
+            if key not in ("name", "a", "b"):
+                raise ConfigError(file, f"{where}.{key}", "unknown field", "a, b, name")
+        name = p.get("name")
+        if not isinstance(name, str) or not name:
+            raise ConfigError(file, f"{where}.name", f"expected a non-empty string, got {name!r}")
+        if name in names:
+            raise ConfigError(file, f"{where}.name", f"duplicate plane name {name!r}")
+        names.add(name)
+        a = p.get("a")
+        if not isinstance(a, dict) or not a:
+            raise ConfigError(file, f"{where}.a", f"expected an inline table joint = coefficient, got {a!r}",
+                              ", ".join(joints))
+        coefs = []
+        for joint, coef in a.items():
+            if joint not in joints:
+                raise ConfigError(file, f"{where}.a.{joint}", "unknown joint", ", ".join(joints))
+            if not isinstance(coef, (int, float)) or isinstance(coef, bool) or not math.isfinite(coef):
+                raise ConfigError(file, f"{where}.a.{joint}", f"expected a finite number, got {coef!r}")
+            coefs.append((joint, float(coef)))
+        if not any(c != 0.0 for _, c in coefs):
+            raise ConfigError(file, f"{where}.a", "every coefficient is zero: the plane bounds nothing")
+        b = p.get("b")
+        if not isinstance(b, (int, float)) or isinstance(b, bool) or not math.isfinite(b):
+            raise ConfigError(file, f"{where}.b", f"expected a finite number (rad), got {b!r}")
+        planes.append(KeepoutPlane(name=name, a=tuple(coefs), b=float(b)))
+    return tuple(planes)
 
 
 def _validate(cfg: RobotConfig) -> None:
@@ -202,12 +266,14 @@ def load_robot_config(path: str | Path) -> RobotConfig:
         if key not in known:
             raise ConfigError(file, f"robot.{key}", "unknown field", ", ".join(sorted(known)))
     for key in raw:
-        if key not in ("robot", "joints", "walls", "gravity", "identification"):
-            raise ConfigError(file, key, "unknown table", "robot, joints, walls, gravity, identification")
+        if key not in ("robot", "joints", "walls", "gravity", "keepout", "identification"):
+            raise ConfigError(file, key, "unknown table",
+                              "robot, joints, walls, gravity, keepout, identification")
     cfg = RobotConfig(
         name=str(robot.get("name", p.stem)), joints=tuple(joints), gains=gains,
         walls=_typed(file, "walls", WallConfig, raw.get("walls", {})),
         gravity=_typed(file, "gravity", GravityConfig, raw.get("gravity", {})),
+        keepout=_keepout(file, raw.get("keepout", []), tuple(joints)),
         blend_s=float(robot.get("blend_s", 0.05)), dt_max=float(robot.get("dt_max", 0.01)),
         compensation=str(robot.get("compensation", "parametric")),
         estop_damping=float(robot.get("estop_damping", 0.2)),

@@ -13,9 +13,10 @@ gets the numpy path, which computes the same (tests/control/test_compiled_contro
 1e-12 over 10 s of ticks in every mode).
 
 Everything but the tick stays in Python and is inherited: __init__ builds every buffer exactly as the numpy
-controller does and hands them to the kernel, so `.leader`/`.follower`, `tau_ref`, `limiter.active`,
-`ref_*` and `hold_pos` are the same arrays on both paths; set_mode/set_reference/reset run the numpy code and
-push the few scalars the kernel keeps (mode, position_only, the pending blend, started, ticks).
+controller does and hands them to the kernel, so `.leader`/`.follower`, `tau_ref`, `limiter.active` (and the
+keep-out planes' `plane_dist`/`plane_active`/...), `ref_*` and `hold_pos` are the same arrays on both paths;
+set_mode/set_reference/reset run the numpy code and push the few scalars the kernel keeps (mode,
+position_only, the pending blend, started, ticks).
 
 Model-based compensation (compensation = "model") runs on this path too: the MuJoCo model's update stays in
 Python (its bindings), called back from inside the C tick; everything around it is C.
@@ -99,6 +100,10 @@ class CompiledPairController(PairController):
             "inv_eps": m.inv_eps, "lim_mid": lim.mid, "lim_half": lim.half, "tau_cap": lim.tau_cap,
             "two_a_brake": lim.two_a_brake, "vel_limit": lim.vel_limit, "current_limit": lim.current_limit,
             "active": lim.active, "braking": lim.braking,
+            "plane_off": lim.plane_off, "plane_two_a": lim.plane_two_a, "plane_dist": lim.plane_dist,
+            "plane_speed": lim.plane_speed, "plane_active": lim.plane_active,
+            "plane_braking": lim.plane_braking, "normals": lim.normals, "plane_sign": lim.plane_sign,
+            "plane_brake": lim.plane_brake,
         }
         full_model = isinstance(m, MujocoModel)
         if full_model:
@@ -108,7 +113,7 @@ class CompiledPairController(PairController):
             "dt": float(dt), "dt_max": float(cfg.dt_max), "blend_s": float(cfg.blend_s),
             "estop_damping": float(cfg.estop_damping), "wall_kp": float(lim.wall_kp),
             "wall_kd": float(lim.wall_kd), "wall_margin": float(lim.margin), "inv_band": float(lim.inv_band),
-            "vel_damping": float(lim.vel_damping), "auto_any": self._auto_any,
+            "vel_damping": float(lim.vel_damping), "auto_any": self._auto_any, "n_planes": lim.n_planes,
         }
         self._k = _pairfast.Kernel(cfg.n, bufs, params, o, m.update if full_model else None, self._rv["out"],
                                    _coerce(cfg.n))

@@ -38,6 +38,27 @@ full motor torque. Motion away from a
 limit (t_in = 0, v_in < 0) is never touched. Far from the limits (pen = 0, over = 0) the law passes unchanged:
 a tick with every joint outside its walls (d >= m), under vel_limit and with vel^2 <= 2*a_b*d (a necessary
 condition for over > 0) returns after the distance check, so the common case costs a few operations.
+
+Self-collision keep-out: the arm folded onto itself (the OMX's wrist and fingers onto its base) is outside
+every joint's own range, so joint walls cannot stop it, and a contact the arm makes with itself at full
+current pushes a finger open harder than the gripper's capped current resists. The robot config lists
+keep-out planes (config.py [[keepout]]), the allowed side being N_k . q <= o_k with N_k a unit normal over the
+joints; each plane is a wall of the same kind, on the distance d_k = o_k - N_k . q and the speed toward it
+v_k = N_k . vel (per arm row, K planes):
+
+    pen, r, over   as above with d_k, v_k, and a_b,k = walls.brake * sum_j |N_kj| * tau_cap_j / J_n,j (the
+                   deceleration along N_k when every joint it bounds brakes with its full torque)
+    kept_k = (1 - r)(1 - over)
+    per joint j, with s_kj = sign(N_kj):   t_in = max(s_kj * desired_j, 0)
+    desired_j += s_kj * t_in * (kept_k - 1)                                     the law's push fades
+    desired   -= (walls.kp * pen + walls.kd * v_k * [pen > 0]) * N_k + over * s_k * tau_cap     push back
+
+The fade is per joint (every joint's push toward the plane, not the push along N_k), so the per-joint current
+cap that clips last cannot turn a law pushing along the plane into a push through it; the braking torque is
+per joint for the same reason. Order within a tick: over-speed fade, keep-out fade, joint walls and the
+over-speed damper, keep-out spring, damper and braking (the compiled tick does the same). A plane whose
+wall and envelope are not reached (d_k >= m and v_k^2 <= 2*a_b,k*d_k) changes nothing, and takes part in the
+early return like a joint.
 """
 
 from __future__ import annotations
@@ -85,6 +106,33 @@ class JointLimiter:
         self.braking = np.zeros(shape)  # `over` of the module docstring: 0..1, how hard the envelope brakes
         self._need = np.zeros(shape, dtype=bool)
         self._engaged = False  # whether the last tick took the full path (active/braking may be non-zero)
+        # keep-out planes (module docstring, "Self-collision keep-out"): unit normals N [K, J], offsets [K]
+        normals, offsets = cfg.keepout_planes()
+        planes = (rows, len(offsets))
+        self.n_planes = len(offsets)
+        self.plane_names = tuple(p.name for p in cfg.keepout)
+        self.normals = normals
+        self._normals_t = np.ascontiguousarray(normals.T)
+        self.plane_sign = np.sign(normals)  # which way each joint moves toward the plane
+        self.plane_brake = self.plane_sign * self.tau_cap[0]  # [K, J] the full braking torque per joint
+        self.plane_off = np.broadcast_to(offsets, planes).copy()
+        # the deceleration along the normal that full braking gives: sum_j |N_kj| * tau_cap_j / J_n_j
+        decel = np.abs(normals) @ (self.tau_cap[0] / cfg.array("j_n"))
+        self.plane_two_a = np.broadcast_to(2.0 * w.brake * decel, planes).copy()
+        self.plane_dist = np.zeros(planes)  # distance (rad) to each plane, < 0 past it
+        self.plane_speed = np.zeros(planes)  # speed toward it, rad/s along the normal
+        self.plane_active = np.zeros(planes)  # 1.0 where a plane's wall or its braking envelope acted
+        self.plane_braking = np.zeros(planes)  # 0..1: how hard its envelope brakes
+        self._pt = np.zeros(planes)
+        self._ppen = np.zeros(planes)
+        self._pkeep = np.zeros(planes)
+        self._pwall = np.zeros(planes)
+        self._pneed = np.zeros(planes, dtype=bool)
+        # column views made once (a slice builds a view object, and the tick must not allocate)
+        self._pcols = [tuple(a[:, k:k + 1] for a in (self._pkeep, self._pt, self.plane_braking))
+                       for k in range(self.n_planes)]
+        self._prows = [(self.plane_sign[k], self.normals[k], self.plane_brake[k])
+                       for k in range(self.n_planes)]
 
     def enforce(self, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray, dt: float) -> np.ndarray:  # noqa: ARG002
         """Apply the walls, the braking envelope and the over-speed damper to `desired` (N*m) in place."""
@@ -106,10 +154,25 @@ class JointLimiter:
         np.subtract(self.margin, d, out=pen)
         np.maximum(t, pen, out=t)
         np.greater(t, 0.0, out=self._need)
-        if not np.count_nonzero(self._need):
+        need = np.count_nonzero(self._need)
+        if self.n_planes:  # the same necessary condition along each plane's normal
+            pd, pv, pt, ppen = self.plane_dist, self.plane_speed, self._pt, self._ppen
+            np.matmul(pos, self._normals_t, out=pt)
+            np.subtract(self.plane_off, pt, out=pd)
+            np.matmul(vel, self._normals_t, out=pv)
+            np.multiply(pv, pv, out=pt)
+            np.multiply(self.plane_two_a, pd, out=ppen)
+            pt -= ppen
+            np.subtract(self.margin, pd, out=ppen)
+            np.maximum(pt, ppen, out=pt)
+            np.greater(pt, 0.0, out=self._pneed)
+            need += np.count_nonzero(self._pneed)
+        if not need:
             if self._engaged:
                 self.active.fill(0.0)
                 self.braking.fill(0.0)
+                self.plane_active.fill(0.0)
+                self.plane_braking.fill(0.0)
                 self._engaged = False
             return desired
         self._engaged = True
@@ -123,6 +186,8 @@ class JointLimiter:
         tin *= keep
         tin *= s
         desired -= tin
+        if self.n_planes:
+            self._plane_fade(desired)
         # direction s of the nearest limit; depth into its soft wall, and the fraction of the law kept: 1 - r
         np.subtract(pos, self.mid, out=t)
         np.sign(t, out=s)
@@ -171,7 +236,59 @@ class JointLimiter:
         np.copysign(t, vel, out=t)
         t *= -self.vel_damping
         desired += t
+        if self.n_planes:
+            self._plane_push(desired)
         return desired
+
+    def _plane_fade(self, desired: np.ndarray) -> None:
+        """Keep-out, first half: per plane its depth, braking and the fraction of the law kept; then every
+        joint's push toward the plane (sign(N_kj) * desired_j > 0) fades by that fraction. Per joint and not
+        along the normal, so that the current cap, which clips joint by joint, cannot turn a law pushing
+        along the plane into a push through it."""
+        pd, pt, pen, keep, wall = self.plane_dist, self._pt, self._ppen, self._pkeep, self._pwall
+        np.subtract(self.margin, pd, out=pen)
+        np.maximum(pen, 0.0, out=pen)
+        np.sign(pen, out=wall)
+        np.multiply(pen, -1.0 / self.margin, out=keep)
+        keep += 1.0
+        np.maximum(keep, 0.0, out=keep)
+        np.maximum(pd, 0.0, out=pt)
+        pt *= self.plane_two_a
+        np.sqrt(pt, out=pt)
+        over = self.plane_braking
+        np.subtract(self.plane_speed, pt, out=over)
+        over *= self.inv_band
+        np.maximum(over, 0.0, out=over)
+        np.minimum(over, 1.0, out=over)
+        np.subtract(1.0, over, out=pt)
+        keep *= pt
+        keep -= 1.0  # now kept - 1: what the law's push toward the plane is multiplied by and added
+        np.sign(over, out=pt)
+        np.maximum(wall, pt, out=self.plane_active)
+        tin = self._tin
+        for k in range(self.n_planes):
+            keep_k, sign_k = self._pcols[k][0], self._prows[k][0]
+            np.multiply(sign_k, desired, out=tin)
+            np.maximum(tin, 0.0, out=tin)
+            tin *= keep_k
+            tin *= sign_k
+            desired += tin
+
+    def _plane_push(self, desired: np.ndarray) -> None:
+        """Keep-out, second half: each plane's spring (kp * depth) and damper (kd * speed, inside the wall)
+        along its normal, and the full braking torque of every joint it bounds, away from it."""
+        pt, t = self._pt, self._t
+        np.multiply(self._ppen, self.wall_kp, out=pt)
+        np.multiply(self.plane_speed, self.wall_kd, out=self._pkeep)
+        self._pkeep *= self._pwall
+        pt += self._pkeep
+        for k in range(self.n_planes):
+            _, push_k, over_k = self._pcols[k]
+            _, normal_k, brake_k = self._prows[k]
+            np.multiply(push_k, normal_k, out=t)
+            desired -= t
+            np.multiply(over_k, brake_k, out=t)
+            desired -= t
 
     def clip_current(self, current: np.ndarray) -> np.ndarray:
         np.maximum(current, self._neg_current_limit, out=current)
