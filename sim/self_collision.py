@@ -2,7 +2,8 @@
 joint configuration.
 
     probe = SelfContactProbe("omx")           # the robot's arm alone (sim.robots.<robot>.build_arm_only)
-    probe.pair_names                          # ("link5/base", "finger_l/link2", ...) body pairs
+    probe.pair_names                          # ("base/link5", "link2/finger_l", ...) body pairs
+    probe.fixed_gaps                          # pairs left out: the same gap in every configuration
     probe.clearance(q)                        # [P] signed distance (m) per geom pair; < 0: penetration
     probe.min_clearance(q), probe.closest(q)  # the smallest one, and which body pair it is
 
@@ -69,13 +70,21 @@ class SelfContactProbe:
                 if compatible and not _filtered(m, b1, b2):
                     pairs.append((g1, g2))
         self.pairs = np.array(pairs, dtype=np.int64)
+        self._fromto = np.zeros(6)
+        # A pair whose gap is the same in every configuration is a joint's own bearing faces (the OMX base and
+        # link 1 turn against each other 1 mm apart), not a collision: found on random poses and left out.
+        lo, hi = np.array([self.arm.limits[j] for j in self.arm.joints]).T * self.scale
+        rng = np.random.default_rng(0)
+        gaps = np.array([self._distances(q) for q in rng.uniform(lo, hi, (32, len(lo)))])
+        fixed = np.ptp(gaps, axis=0) < 1e-9
 
         def body(g: int) -> str:
             return m.body(m.geom_bodyid[g]).name[len(prefix):]
 
-        self.pair_bodies = tuple((body(g1), body(g2)) for g1, g2 in pairs)
+        self.fixed_gaps = tuple(sorted({f"{body(g1)}/{body(g2)}" for g1, g2 in self.pairs[fixed]}))
+        self.pairs = self.pairs[~fixed]
+        self.pair_bodies = tuple((body(g1), body(g2)) for g1, g2 in self.pairs)
         self.pair_names = tuple(f"{a}/{b}" for a, b in self.pair_bodies)
-        self._fromto = np.zeros(6)
         self._floor = int(m.geom("floor").id)
         base = int(m.body(self.arm.mj("base")).id)
         self._moving = np.array([g for g in geoms if int(m.geom_bodyid[g]) != base], dtype=np.int64)
@@ -87,14 +96,17 @@ class SelfContactProbe:
         d.qpos[self._sub] = d.qpos[self._qadr[-1]]
         mujoco.mj_kinematics(self.model, d)
 
-    def clearance(self, q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """[P] signed distance (m) of every self-contact geom pair at q (at most FAR); < 0: penetration."""
+    def _distances(self, q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         self.set(q)
         out = np.empty(len(self.pairs)) if out is None else out
         m, d, ft = self.model, self.data, self._fromto
         for k, (g1, g2) in enumerate(self.pairs):
             out[k] = mujoco.mj_geomDistance(m, d, int(g1), int(g2), FAR, ft)
         return out
+
+    def clearance(self, q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """[P] signed distance (m) of every self-contact geom pair at q (at most FAR); < 0: penetration."""
+        return self._distances(q, out)
 
     def floor_clearance(self, q: np.ndarray) -> float:
         """The smallest distance (m) of a moving link to the surface the base stands on (z = 0), < 0 below

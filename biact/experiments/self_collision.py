@@ -32,16 +32,13 @@ from sim.self_collision import SelfContactProbe
 
 
 class Sampler:
-    """Clearances of a robot's self-contact pairs over sets of configurations, the fixed gaps left out."""
+    """Clearances of a robot's self-contact pairs (the probe leaves fixed gaps out) over configurations."""
 
     def __init__(self, cfg: RobotConfig, probe: SelfContactProbe, q: np.ndarray) -> None:
         self.cfg, self.probe = cfg, probe
-        clear, floor = self.measure(q, progress=sys.stderr.isatty())
-        fixed = np.ptp(clear, axis=0) < 1e-9  # the same gap everywhere: a bearing, not a collision
-        self.fixed = sorted({probe.pair_names[k] for k in np.flatnonzero(fixed)})
-        self.use = ~fixed
-        self.q, self.clear, self.floor = q, clear[:, self.use], floor
-        self.names = np.array(probe.pair_names)[self.use]
+        self.q = q
+        self.clear, self.floor = self.measure(q, progress=sys.stderr.isatty())
+        self.names = np.array(probe.pair_names)
 
     def measure(self, q: np.ndarray, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """([N, P] clearance of every pair, [N] clearance to the floor) at configurations q [N, J]."""
@@ -54,7 +51,7 @@ class Sampler:
     def nearest(self, q: np.ndarray) -> np.ndarray:
         """[N] the smallest clearance of a pair that can collide, +inf below the floor (unreachable)."""
         clear, floor = self.measure(q)
-        out = clear[:, self.use].min(axis=1)
+        out = clear.min(axis=1)
         out[floor < 0.0] = np.inf
         return out
 
@@ -174,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
     mm = args.clearance * 1e3
     print(f"{cfg.name}: {len(probe.pairs)} self-contact geom pairs; {args.samples} configurations over the "
           f"joint box, {reach.mean():.1%} of them above the floor")
-    print(f"  fixed gaps left out: {', '.join(s.fixed) or 'none'}")
+    print(f"  fixed gaps left out: {', '.join(probe.fixed_gaps) or 'none'}")
     print(f"  above the floor: in contact {np.mean((nearest < 0) & reach):.2%}, nearer than {mm:.0f} mm "
           f"{near.mean():.2%} of the box")
     for pair in sorted(set(s.names)):

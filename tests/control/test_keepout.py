@@ -6,6 +6,7 @@ keep-out by the operator's hand while its follower stops at the plane."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 from pathlib import Path
@@ -225,3 +226,33 @@ def fold_into_keepout(cfg, backend: str, probe: SelfContactProbe, target: np.nda
         if k % 5 == 0:
             clearance = min(clearance, probe.min_clearance(q))
     return nearest, clearance, contacts, peak
+
+
+# the wrist folded back onto the upper arm and link 1, deep past the plane: MuJoCo has the links in contact
+TARGET = np.array([0.0, 0.0, 1.0, 1.8, 0.6])
+
+
+def test_the_target_pose_is_a_self_collision(probe) -> None:  # noqa: ANN001
+    pair, clearance = probe.closest(TARGET)
+    normals, offsets = OMX.keepout_planes()
+    assert clearance < 0.0 and probe.floor_clearance(TARGET) > 0.0, (pair, clearance)
+    assert np.all(offsets - normals @ START > 0.3) and np.any(offsets - normals @ TARGET < -0.3)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_law_at_full_current_into_the_keepout_stops_at_its_plane(backend, probe) -> None:  # noqa: ANN001
+    nearest, clearance, contacts, peak = fold_into_keepout(OMX, backend, probe, TARGET)
+    print(f"{backend}: smallest plane distance {nearest:+.4f} rad, smallest link clearance "
+          f"{clearance * 1e3:+.1f} mm, peak |i| / cap {peak:.3f}")
+    assert peak > 0.95, "the law did not ask for the full current: the test proves nothing"
+    assert peak <= 1.0 + 1e-9
+    assert nearest > 0.0, f"{backend}: the follower went {-nearest:.4f} rad past the keep-out plane"
+    assert not contacts and clearance > 0.005, (contacts, clearance)
+
+
+def test_without_the_keepout_the_same_law_folds_the_arm_into_itself(probe) -> None:  # noqa: ANN001
+    """What the keep-out prevents: the limiter of joint walls alone lets the same law fold the wrist onto the
+    arm's own links at full current (the test above fails on the old limiter)."""
+    old = dataclasses.replace(OMX, keepout=())
+    nearest, clearance, contacts, _ = fold_into_keepout(old, BACKENDS[-1], probe, TARGET)
+    assert nearest < -0.2 and contacts and clearance < 0.0, (nearest, contacts, clearance)
