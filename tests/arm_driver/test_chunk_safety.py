@@ -3,13 +3,19 @@ whatever a chunk says, the follower stays within its position limits and the com
 (issue 12, finding 1).
 
 1. The fault-injection chunk (positions at the current pose, velocity and torque references 1e4) is rejected
-   with its reason counted in status, and the follower does not move.
+   with its reason counted in status, and the follower does not move; so is a chunk whose positions fold the
+   arm into itself (past the robot's self-collision keep-out plane by more than the gate's margin).
 2. The worst chunks the gate accepts, streamed for seconds each: positions just inside the accepted margin
    past a limit with velocity and torque at their bounds toward it, the same swinging from one limit to the
-   other, torque or velocity alone at their bounds, and position-only chunks swinging between the limits at
-   vel_limit and jumping from one limit to the other every row. Every chunk must be accepted (or the test
-   proves nothing); the largest excursion past a limit and the largest commanded current are measured from the
-   driver's own state blocks.
+   other, torque or velocity alone at their bounds, position-only chunks swinging between the limits at
+   vel_limit and jumping from one limit to the other every row, and the same aimed into the arm's own base:
+   positions just inside the accepted margin past the keep-out plane, the gripper open, with velocity and
+   torque at their bounds into it. Positions that would lie further inside the keep-out than the gate accepts
+   are moved back along its normal to just inside the margin. Every chunk must be accepted (or the test
+   proves nothing); the largest excursion past a joint limit and past the keep-out plane, the smallest
+   clearance between the arm's own links (MuJoCo's geometry at the reported poses) and the largest commanded
+   current are measured from the driver's own state blocks. No joint may pass its limit, the follower may
+   not pass the plane, and its links never touch.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from common.messages import ActionChunk, Command, JointStateBlock
 from common.transport import TypedPublisher, TypedSubscriber, query_status
 from services.arm_driver.config import ChunkConfig
 from services.arm_driver.control import load_robot_config
+from sim.self_collision import SelfContactProbe
 
 RIG, ARM = "omx", "main"
 ROBOT = load_robot_config("omx")
@@ -32,18 +39,29 @@ CURRENT_LIMIT = ROBOT.array("current_limit")
 # The bus rounds Goal_Current to its register's LSB: the controller's cap of 1.0 A (the gripper) goes out as
 # 372 LSB = 1.00068 A. What the driver reports is what the bus sent, so allow that half LSB.
 QUANTUM = xm430.AMP_PER_LSB / 2
-# What the limiter cannot own: these chunks fold the wrist back onto the follower's base, and the base then
-# pushes a finger open harder than the gripper's capped current can pull (a self-collision the driver does not
-# guard against yet: the closing note of stop 19). The finger ends at a hard stop, but at a 1 ms step MuJoCo's
-# stiffest stable stop still gives for about 0.7 ms of the impact's speed, and the reading rounds to a count:
-# so the gripper (the last joint) may read up to two counts past pos_max. The arm joints get no allowance.
-PAST_LIMIT_ALLOWED = np.array([0.0, 0.0, 0.0, 0.0, 2 * xm430.RAD_PER_COUNT])
+NORMALS, OFFSETS = ROBOT.keepout_planes()
+assert len(OFFSETS), "the OMX config has a self-collision keep-out"
 _C = ChunkConfig()
 # just inside what the gate accepts (see ArmLimits.for_robot)
 MARGIN = 0.999 * _C.limit_margin
 VEL = 0.999 * (1 + _C.ref_tolerance) * ROBOT.array("vel_limit")
 TAU = 0.999 * (1 + _C.ref_tolerance) * ROBOT.array("k_t") * CURRENT_LIMIT
 K, DT_NS = 100, 10_000_000  # 1 s chunks at 100 Hz, as the policy server sends
+# the wrist folded back onto the upper arm and link 1 (MuJoCo has the links in contact there), gripper open
+FOLD = np.array([0.0, 0.0, 1.0, 1.8, HI[-1]])
+FOLD_BEHIND = np.array([2.8, 0.0, 0.78, 1.44, HI[-1]])  # over the long side of the base, behind the arm
+
+
+def accepted(pos: np.ndarray) -> np.ndarray:
+    """Position rows [K, J] moved back along each keep-out normal to just inside the margin the gate accepts
+    past the plane (rows already there are left alone), within the accepted joint box."""
+    pos = pos.copy()
+    for _ in range(5):
+        past = pos @ NORMALS.T - OFFSETS - MARGIN  # [K, planes], > 0: the gate would refuse the row
+        pos -= np.maximum(past, 0.0) @ NORMALS
+        np.clip(pos, LO - MARGIN, HI + MARGIN, out=pos)
+    assert np.all(pos @ NORMALS.T - OFFSETS < _C.limit_margin)
+    return pos
 
 
 class Link:
@@ -109,15 +127,28 @@ def test_a_chunk_with_huge_velocity_and_torque_is_rejected_and_moves_nothing(lin
         ref[:, 1:, :] = 1e4
         link.send(ref)
         time.sleep(0.1)
+    for _ in range(5):  # positions past the keep-out plane by twice the gate's margin, fields otherwise tame
+        ref = np.zeros((K, 3, 5))
+        ref[:, 0, :] = accepted(np.tile(FOLD, (K, 1))) + 2 * _C.limit_margin * NORMALS[0]
+        link.send(ref)
+        time.sleep(0.1)
     c = link.counters()
     reason = "chunk.main.rejected.vel_out_of_limits"
     assert c.get(reason, 0) - before.get(reason, 0) == 10
+    reason = "chunk.main.rejected.self_collision"
+    assert c.get(reason, 0) - before.get(reason, 0) == 5
     assert c.get("chunk.main.accepted", 0) == before.get("chunk.main.accepted", 0)
     now = link.latest()
     assert now.mode == "hold" and np.all(np.abs(now.follower.pos[-1] - start) < 0.02)
 
 
 def _worst(pattern: str, step: int, pos_now: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    ref, fields = _worst_raw(pattern, step, pos_now)
+    ref[:, 0, :] = accepted(ref[:, 0, :])
+    return ref, fields
+
+
+def _worst_raw(pattern: str, step: int, pos_now: np.ndarray) -> tuple[np.ndarray, list[str]]:
     ref = np.zeros((K, 3, 5))
     up = step % 2 == 0
     if pattern in ("all_up", "all_down", "swing"):
@@ -126,6 +157,18 @@ def _worst(pattern: str, step: int, pos_now: np.ndarray) -> tuple[np.ndarray, li
         ref[:, 1, :] = VEL if toward_hi else -VEL
         ref[:, 2, :] = -TAU if toward_hi else TAU  # a positive leader torque pushes the follower down
         return ref, ["pos", "vel", "tau"]
+    if pattern in ("fold", "fold_behind", "fold_swing"):
+        # into the base: velocity and torque at their bounds along the plane's normal, the gripper opening
+        target = FOLD_BEHIND if pattern == "fold_behind" or (pattern == "fold_swing" and not up) else FOLD
+        toward = np.sign(NORMALS[0])
+        toward[-1] = 1.0
+        ref[:, 0, :] = target
+        ref[:, 1, :] = VEL * toward
+        ref[:, 2, :] = -TAU * toward
+        return ref, ["pos", "vel", "tau"]
+    if pattern == "fold_pos_only_jump":  # every row from the home pose to the fold and back
+        ref[:, 0, :] = np.where((np.arange(K) % 2 == 0)[:, None], np.array([0.0, -0.2, 0.3, 0.5, 0.2]), FOLD)
+        return ref, ["pos"]
     if pattern in ("tau_up", "tau_down"):
         ref[:, 0, :] = pos_now
         ref[:, 2, :] = -TAU if pattern == "tau_up" else TAU
@@ -146,11 +189,13 @@ def _worst(pattern: str, step: int, pos_now: np.ndarray) -> tuple[np.ndarray, li
 
 PATTERNS = {  # pattern -> seconds
     "all_down": 2.0, "all_up": 2.0, "swing": 4.0, "tau_up": 1.5, "tau_down": 1.5, "vel_up": 1.5,
-    "vel_down": 1.5, "pos_only_swing": 4.0, "pos_only_jump": 2.0,
+    "vel_down": 1.5, "pos_only_swing": 4.0, "pos_only_jump": 2.0, "fold": 2.0, "fold_behind": 2.0,
+    "fold_swing": 4.0, "fold_pos_only_jump": 2.0,
 }
 
 
 def test_worst_valid_chunks_keep_the_follower_within_its_limits(link) -> None:  # noqa: ANN001
+    probe = SelfContactProbe("omx")
     report = {}
     for pattern, seconds in PATTERNS.items():
         before = link.counters()
@@ -184,11 +229,23 @@ def test_worst_valid_chunks_keep_the_follower_within_its_limits(link) -> None:  
         pos = np.concatenate([b.follower.pos for b in blocks])
         cur = np.concatenate([b.follower.i_cmd for b in blocks])
         excursion = np.maximum(pos - HI, LO - pos).max(axis=0)  # > 0: past a limit
-        report[pattern] = (excursion.max(), (np.abs(cur).max(axis=0) / CURRENT_LIMIT).max())
-        print(f"{pattern:>15}: largest excursion {excursion.max():+.4f} rad "
-              f"(per joint {np.round(excursion, 4)}), peak |i_cmd| / cap {report[pattern][1]:.3f}")
-        assert np.all(excursion <= PAST_LIMIT_ALLOWED), f"{pattern}: past a limit by {np.round(excursion, 4)}"
+        past_plane = float((pos @ NORMALS.T - OFFSETS).max())  # > 0: past the keep-out plane
+        clearance = min(probe.min_clearance(q) for q in pos[::5])  # the reported pose every 5 ms
+        report[pattern] = (excursion.max(), (np.abs(cur).max(axis=0) / CURRENT_LIMIT).max(), past_plane,
+                           clearance)
+        print(f"{pattern:>18}: largest excursion {excursion.max():+.4f} rad (per joint "
+              f"{np.round(excursion, 4)}), past the keep-out {past_plane:+.4f} rad, link clearance "
+              f"{clearance * 1e3:+.1f} mm, peak |i_cmd| / cap {report[pattern][1]:.3f}")
+        assert np.all(excursion <= 0.0), f"{pattern}: past a limit by {np.round(excursion, 4)}"
+        assert past_plane <= 0.0, f"{pattern}: {past_plane:.4f} rad past the keep-out plane"
+        assert clearance > 0.0, f"{pattern}: the arm's links touched ({clearance * 1e3:+.1f} mm)"
         assert np.all(np.abs(cur) <= CURRENT_LIMIT + QUANTUM), f"{pattern}: current over the cap"
-    # the test drove the arm hard: somewhere the current reached its cap and a joint came close to a limit
+    # the test drove the arm hard: somewhere the current reached its cap, a joint came close to a limit, and
+    # the follower reached the keep-out's soft wall
     assert max(r[1] for r in report.values()) > 0.95
     assert max(r[0] for r in report.values()) > -0.05
+    assert max(r[2] for r in report.values()) > -ROBOT.walls.margin
+    worst = min(report, key=lambda p: report[p][3])
+    print(f"overall: largest excursion {max(r[0] for r in report.values()):+.4f} rad, past the keep-out "
+          f"{max(r[2] for r in report.values()):+.4f} rad, smallest link clearance "
+          f"{report[worst][3] * 1e3:+.1f} mm ({worst})")

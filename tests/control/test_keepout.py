@@ -102,7 +102,7 @@ def reference(cfg, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray) -> np.
     planes = []
     for n, o in zip(normals, offsets, strict=True):
         d, v = o - float(n @ pos), float(n @ vel)
-        a_b = w.brake * float(np.abs(n) @ (cap / j_n))
+        a_b = w.brake * float(np.min((np.abs(n) * cap / j_n)[n != 0]))
         pen = max(w.margin - d, 0.0)
         r = min(pen / w.margin, 1.0)
         over = min(max((v - math.sqrt(2 * a_b * max(d, 0.0))) / w.brake_band, 0.0), 1.0)
@@ -126,7 +126,8 @@ def reference(cfg, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray) -> np.
         sv = math.copysign(1.0, vel[j]) if vel[j] != 0 else 0.0
         tau[j] -= cfg.vel_limit_damping * max(abs(vel[j]) - g.vel_limit, 0.0) * sv
     for n, pen, v, over in planes:
-        tau -= (w.kp * pen + w.kd * v * (1.0 if pen > 0 else 0.0)) * n + over * np.sign(n) * cap
+        moving = np.clip(np.sign(n) * vel / w.brake_band, 0.0, 1.0)
+        tau -= (w.kp * pen + w.kd * v * (1.0 if pen > 0 else 0.0)) * n + over * moving * np.sign(n) * cap
     return tau
 
 
@@ -256,3 +257,28 @@ def test_without_the_keepout_the_same_law_folds_the_arm_into_itself(probe) -> No
     old = dataclasses.replace(OMX, keepout=())
     nearest, clearance, contacts, _ = fold_into_keepout(old, BACKENDS[-1], probe, TARGET)
     assert nearest < -0.2 and contacts and clearance < 0.0, (nearest, contacts, clearance)
+
+
+def test_a_teleop_leader_pushed_into_the_keepout_leaves_its_follower_at_the_plane(probe, rig) -> None:  # noqa: ANN001
+    """The operator's hand pulls the leader (through the arm driver's own sim rig and tick) hard toward the
+    folded pose: the leader is pushed past the plane (a person can overpower its motors), the follower stops
+    at the plane, clear of itself, and the leader feels it (the bilateral law pulls it back out)."""
+    world, ctl, pair = rig.make_pair(OMX, home=START)
+    normals, offsets = OMX.keepout_planes()
+    lead, follow, clearance, contacts = np.inf, np.inf, np.inf, set()
+    for k in range(3000):
+        # three times the usual hand stiffness: several N*m toward the fold at the start
+        world.set_hand_torque("leader", 3.0 * rig.hand_torque(world, ctl, TARGET))
+        pair.tick()
+        ql, qf = world.joint_positions("leader"), world.joint_positions("follower")
+        lead = min(lead, float((offsets - normals @ ql).min()))
+        follow = min(follow, float((offsets - normals @ qf).min()))
+        contacts.update(_self_contacts(world.model, world.data, "arm_follower"))
+        if k % 5 == 0:
+            clearance = min(clearance, probe.min_clearance(qf))
+    print(f"leader {lead:+.3f} rad, follower {follow:+.4f} rad from the plane; follower clearance "
+          f"{clearance * 1e3:+.1f} mm")
+    assert ctl.mode == "teleop"
+    assert lead < -0.05, f"the hand did not push the leader into the keep-out ({lead:+.3f} rad)"
+    assert follow > 0.0, f"the follower went {-follow:.4f} rad past the plane"
+    assert not contacts and clearance > 0.005, (contacts, clearance)

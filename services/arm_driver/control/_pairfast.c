@@ -314,17 +314,23 @@ static void limiter_enforce(Kernel *k, double *desired) {
         k->active[x] = np_max(np_max(in_wall, np_sign(t)), np_sign(over));
         desired[x] += copysign(t, v) * -k->vel_damping;
     }
-    /* keep-out spring and damper along each normal, full braking of every joint a plane bounds */
+    /* keep-out spring and damper along each normal, braking of the joints moving toward a plane */
     for (int r = 0; r < 2; r++) {
         double *dr = desired + r * n;
         for (int q = 0; q < np_; q++) {
             const int y = r * np_ + q;
             if (!pneed[y]) continue;
-            const double *nq = k->normals + q * n, *bq = k->plane_brake + q * n;
+            const double *nq = k->normals + q * n, *bq = k->plane_brake + q * n, *sq = k->plane_sign + q * n;
+            const double *v = k->vel + r * n;
             const double push = pen_of[y] * k->wall_kp + k->plane_speed[y] * k->wall_kd * wall_of[y];
             const double over = k->plane_braking[y];
             for (int j = 0; j < n; j++) dr[j] -= push * nq[j];
-            for (int j = 0; j < n; j++) dr[j] -= over * bq[j];
+            for (int j = 0; j < n; j++) { /* braking, on the joints moving toward the plane */
+                double w = np_min(np_max(v[j] * sq[j] * inv_band, 0.0), 1.0);
+                w *= bq[j];
+                w *= over;
+                dr[j] -= w;
+            }
         }
     }
 }

@@ -46,19 +46,23 @@ keep-out planes (config.py [[keepout]]), the allowed side being N_k . q <= o_k w
 joints; each plane is a wall of the same kind, on the distance d_k = o_k - N_k . q and the speed toward it
 v_k = N_k . vel (per arm row, K planes):
 
-    pen, r, over   as above with d_k, v_k, and a_b,k = walls.brake * sum_j |N_kj| * tau_cap_j / J_n,j (the
-                   deceleration along N_k when every joint it bounds brakes with its full torque)
+    pen, r, over   as above with d_k, v_k, and a_b,k = walls.brake * min_j |N_kj| * tau_cap_j / J_n,j over
+                   the joints it bounds (the deceleration along N_k that braking gives whichever of them
+                   carries the approach)
     kept_k = (1 - r)(1 - over)
     per joint j, with s_kj = sign(N_kj):   t_in = max(s_kj * desired_j, 0)
     desired_j += s_kj * t_in * (kept_k - 1)                                     the law's push fades
-    desired   -= (walls.kp * pen + walls.kd * v_k * [pen > 0]) * N_k + over * s_k * tau_cap     push back
+    w_kj   = clip(s_kj * vel_j / walls.brake_band, 0, 1)                        joint j moving toward it
+    desired_j -= (walls.kp * pen + walls.kd * v_k * [pen > 0]) * N_kj + over * w_kj * s_kj * tau_cap_j
 
 The fade is per joint (every joint's push toward the plane, not the push along N_k), so the per-joint current
 cap that clips last cannot turn a law pushing along the plane into a push through it; the braking torque is
-per joint for the same reason. Order within a tick: over-speed fade, keep-out fade, joint walls and the
-over-speed damper, keep-out spring, damper and braking (the compiled tick does the same). A plane whose
-wall and envelope are not reached (d_k >= m and v_k^2 <= 2*a_b,k*d_k) changes nothing, and takes part in the
-early return like a joint.
+per joint for the same reason, and only on the joints that carry the approach: full braking of a joint that
+is not moving toward the plane would only shove its neighbours through their own limits (the inertia coupling
+of the links), which the worst-chunk test showed where the plane meets j4's upper limit. Order within a
+tick: over-speed fade, keep-out fade, joint walls and the over-speed damper, keep-out spring, damper and
+braking (the compiled tick does the same). A plane whose wall and envelope are not reached (d_k >= m and
+v_k^2 <= 2*a_b,k*d_k) changes nothing, and takes part in the early return like a joint.
 """
 
 from __future__ import annotations
@@ -116,8 +120,11 @@ class JointLimiter:
         self.plane_sign = np.sign(normals)  # which way each joint moves toward the plane
         self.plane_brake = self.plane_sign * self.tau_cap[0]  # [K, J] the full braking torque per joint
         self.plane_off = np.broadcast_to(offsets, planes).copy()
-        # the deceleration along the normal that full braking gives: sum_j |N_kj| * tau_cap_j / J_n_j
-        decel = np.abs(normals) @ (self.tau_cap[0] / cfg.array("j_n"))
+        # the deceleration along the normal that braking guarantees when any one of its joints carries the
+        # approach: min_j |N_kj| * tau_cap_j / J_n_j over the joints it bounds
+        per_joint = np.abs(normals) * (self.tau_cap[0] / cfg.array("j_n"))
+        decel = np.where(normals != 0, per_joint, np.inf).min(axis=1, initial=np.inf)
+        decel[~np.isfinite(decel)] = 0.0
         self.plane_two_a = np.broadcast_to(2.0 * w.brake * decel, planes).copy()
         self.plane_dist = np.zeros(planes)  # distance (rad) to each plane, < 0 past it
         self.plane_speed = np.zeros(planes)  # speed toward it, rad/s along the normal
@@ -237,7 +244,7 @@ class JointLimiter:
         t *= -self.vel_damping
         desired += t
         if self.n_planes:
-            self._plane_push(desired)
+            self._plane_push(vel, desired)
         return desired
 
     def _plane_fade(self, desired: np.ndarray) -> None:
@@ -274,9 +281,9 @@ class JointLimiter:
             tin *= sign_k
             desired += tin
 
-    def _plane_push(self, desired: np.ndarray) -> None:
+    def _plane_push(self, vel: np.ndarray, desired: np.ndarray) -> None:
         """Keep-out, second half: each plane's spring (kp * depth) and damper (kd * speed, inside the wall)
-        along its normal, and the full braking torque of every joint it bounds, away from it."""
+        along its normal, and the braking torque of every joint it bounds that moves toward it."""
         pt, t = self._pt, self._t
         np.multiply(self._ppen, self.wall_kp, out=pt)
         np.multiply(self.plane_speed, self.wall_kd, out=self._pkeep)
@@ -284,10 +291,15 @@ class JointLimiter:
         pt += self._pkeep
         for k in range(self.n_planes):
             _, push_k, over_k = self._pcols[k]
-            _, normal_k, brake_k = self._prows[k]
+            sign_k, normal_k, brake_k = self._prows[k]
             np.multiply(push_k, normal_k, out=t)
             desired -= t
-            np.multiply(over_k, brake_k, out=t)
+            np.multiply(vel, sign_k, out=t)
+            t *= self.inv_band
+            np.maximum(t, 0.0, out=t)
+            np.minimum(t, 1.0, out=t)
+            t *= brake_k
+            t *= over_k
             desired -= t
 
     def clip_current(self, current: np.ndarray) -> np.ndarray:
