@@ -1,18 +1,23 @@
 """The gripper's end stops against pushes the motor cannot resist (issue 12, finding 1: whatever a chunk says,
 the follower stays within its position limits).
 
-A worst valid chunk can fold the arm onto its own base; the base then pushes a finger open harder than the
-gripper's current cap resists, and only the rack's mechanical stop keeps the finger inside its range. The
-chunk-safety test against the service meets that only when its timing happens to bring the arm there, so
-these two reproduce it deterministically: the stop alone under a steady push, then the driver (in-process,
-real MuJoCo, the realistic XM430 sensing) with the arm folded onto its base under the torque-at-its-bound
-chunk of the chunk-safety test.
+A worst valid chunk could fold the arm onto its own base; the base then pushed a finger open harder than the
+gripper's current cap resists, and only the rack's mechanical stop kept the finger inside its range. The
+limiter's self-collision keep-out (control/limits.py) now keeps the arm out of its base; the stop stays the
+last line of defence. These reproduce it deterministically: the stop alone under a steady push, then the
+driver (in-process, real MuJoCo, the realistic XM430 sensing) with the arm folded onto its base under the
+torque-at-its-bound chunk of the chunk-safety test: without the keep-out the base presses a finger harder
+than the motor can pull and the stop holds it; with the keep-out the arm is pushed out of its base and the
+base never presses a finger that hard.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import mujoco
 import numpy as np
+import pytest
 
 from biact.experiments.sim_session import SimSession, sim_rig_config
 from common import xm430
@@ -72,9 +77,12 @@ def _base_push_on_fingers(m: mujoco.MjModel, d: mujoco.MjData, base: int, finger
     return largest
 
 
-def test_a_chunk_that_folds_the_arm_onto_its_base_keeps_the_gripper_within_its_limits() -> None:
+@pytest.mark.parametrize("keepout", [False, True], ids=["without_keepout", "with_keepout"])
+def test_a_chunk_that_folds_the_arm_onto_its_base_keeps_the_gripper_within_its_limits(keepout: bool) -> None:
     chunks = ChunkConfig(timeout_s=0.2, blend_s=0.02)  # as the chunk-safety test's deployment
-    session = SimSession(sim_rig_config(pace="realtime", chunks=chunks))
+    robot = ROBOT if keepout else dataclasses.replace(ROBOT, keepout=())
+    normals, offsets = ROBOT.keepout_planes()
+    session = SimSession(sim_rig_config(pace="realtime", chunks=chunks), robot=robot)
     try:
         m, d = session.world.model, session.world.data
         base = m.body("main_follower_base").id
@@ -102,9 +110,14 @@ def test_a_chunk_that_folds_the_arm_onto_its_base_keeps_the_gripper_within_its_l
                 excursion = np.maximum(excursion, np.maximum(f.pos - HI, LO - f.pos))
                 peak_current = np.maximum(peak_current, np.abs(f.i_cmd))
                 push = max(push, _base_push_on_fingers(m, d, base, fingers))
+        out_of_it = float((offsets - normals @ session.world.joint_positions("main_follower")).min())
     finally:
         session.close()
-    # the scenario happened: the base pushed a finger harder than the gripper's motor can pull back
-    assert push > MOTOR_FORCE, f"the base pressed a finger with {push:.0f} N only"
+    print(f"keep-out {keepout}: base push on a finger up to {push:.0f} N (motor {MOTOR_FORCE:.0f} N), "
+          f"plane distance at the end {out_of_it:+.3f} rad")
+    if keepout:  # pushed out of its base, the arm never presses a finger harder than the motor can pull
+        assert push < MOTOR_FORCE and out_of_it >= 0.0, (push, out_of_it)
+    else:  # the scenario happened: the base pushed a finger harder than the gripper's motor can pull back
+        assert push > MOTOR_FORCE, f"the base pressed a finger with {push:.0f} N only"
     assert np.all(excursion <= 0.0), f"past a limit by {np.round(excursion * 1e3, 2)} mrad"
     assert np.all(peak_current <= CURRENT_LIMIT + xm430.AMP_PER_LSB / 2), "current over the cap"
