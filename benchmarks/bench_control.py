@@ -6,6 +6,8 @@ Rows:
   the compiled tick (control/_pairfast.c) side by side, timed in alternating blocks of ticks: median and p90
   in us. Targets: numpy median <= 50 us (issue 3), compiled median <= 10 us (issue 16), per pair.
 - physics only (mj_step of the world, no buses): the floor.
+- the self-collision keep-out's cost: the teleop tick with the robot config's keep-out planes and without
+  them, clear of the planes and inside a plane's soft wall, each backend, all interleaved.
 - the rig's tick (services.arm_driver.rig: read both buses, controller step, safety, write both, record,
   world.step) for 1 and 2 pairs: median us per tick and the real-time factor two ways: 1 ms / median tick, and
   simulated s per wall s (the total time, VM freezes and other load included). Target: >= 2x for one pair,
@@ -59,6 +61,64 @@ def _controller_times(cfg, mode: str, n: int, backends: tuple[str, ...] = ("nump
                 step(lp, lc, fp, fc)
                 times[i] = clock() - t0
     return out
+
+
+def _keepout_times(cfg, n: int, pose: np.ndarray) -> dict[tuple[str, bool], np.ndarray]:  # noqa: ANN001
+    """Teleop step times (s) at `pose` (both arms, a little noise) per (backend, keep-out on): the robot's
+    keep-out planes and none, every combination in alternating blocks of BLOCK ticks so that load falls on
+    each alike. Backends not built here are left out."""
+    import dataclasses
+
+    from services.arm_driver.control import PairController
+    from services.arm_driver.control.fast import resolve_backend
+
+    rng = np.random.default_rng(1)
+    lp, fp = pose + rng.normal(0, 0.002, cfg.n), pose + rng.normal(0, 0.002, cfg.n)
+    lc, fc = rng.normal(0, 0.2, cfg.n), rng.normal(0, 0.2, cfg.n)
+    backends = ("numpy", "c") if resolve_backend("auto")[0] == "c" else ("numpy",)
+    ctls = {}
+    for b in backends:
+        for on in (False, True):
+            ctl = PairController(cfg if on else dataclasses.replace(cfg, keepout=()), backend=b)
+            ctl.set_mode("teleop")
+            for _ in range(200):
+                ctl.step(lp, lc, fp, fc)
+            ctls[(b, on)] = ctl
+    out = {key: np.empty(n) for key in ctls}
+    clock = time.perf_counter
+    for start in range(0, n, BLOCK):
+        for key, ctl in ctls.items():
+            step, times = ctl.step, out[key]
+            for i in range(start, min(n, start + BLOCK)):
+                t0 = clock()
+                step(lp, lc, fp, fc)
+                times[i] = clock() - t0
+    return out
+
+
+def _keepout_table(cfg, n: int) -> None:  # noqa: ANN001
+    """What the self-collision keep-out costs per tick: clear of its planes (the common case) and inside a
+    plane's soft wall (the full path), with and without the planes, side by side."""
+    if not cfg.keepout:
+        print(f"keep-out cost: {cfg.name} has no keep-out planes")
+        return
+    normals, offsets = cfg.keepout_planes()
+    clear = np.random.default_rng(0).normal(0, 0.2, cfg.n)  # the pose of the rows above
+    # half-way into the first plane's soft wall, from the middle of the joint box
+    mid = 0.5 * (cfg.array("pos_min") + cfg.array("pos_max"))
+    wall = mid + (offsets[0] - 0.5 * cfg.walls.margin - normals[0] @ mid) * normals[0]
+    rows = []
+    for name, pose in (("teleop, clear of the planes", clear), ("teleop, in a plane's soft wall", wall)):
+        t = {k: v * 1e6 for k, v in _keepout_times(cfg, n, pose).items()}
+        for b in ("numpy", "c"):
+            if (b, True) not in t:
+                continue
+            off, on = np.median(t[(b, False)]), np.median(t[(b, True)])
+            rows.append((name, "compiled" if b == "c" else b, f"{off:.2f}", f"{on:.2f}", f"{on - off:+.2f}",
+                         f"{on / off:.2f}x"))
+    print_table(f"keep-out cost: {len(cfg.keepout)} plane(s) of {cfg.name} against none, {n} ticks each, "
+                f"alternating blocks of {BLOCK}", ("pose", "tick", "no keep-out median us",
+                                                    "keep-out median us", "difference us", "ratio"), rows)
 
 
 def _sim_pair(cfg, pairs: tuple[str, ...] = ("arm",), scene=None, home=None, robot: str = "omx"):  # noqa: ANN001, ANN202
@@ -255,6 +315,7 @@ def run(args: argparse.Namespace) -> int:
                 f"<= {TARGET_C_STEP_US:.0f} us compiled)",
                 ("mode", "numpy median us", "numpy p90 us", "compiled median us", "compiled p90 us",
                  "speed-up", "compiled meets target"), crows)
+    _keepout_table(cfg, n)
     rows = []
     per, rtf = _sim_ticks(("arm",), cfg, n, with_control=False)
     rows.append(("physics + motor models only, 1 pair", f"{np.median(per) * 1e6:.1f}",

@@ -161,3 +161,19 @@ def test_cli_rejects_an_unknown_object(capsys) -> None:  # noqa: ANN001
     rc = biact_main(["sim", "teleop", "--object", "brick"])
     assert rc == 2
     assert "unknown object 'brick'" in capsys.readouterr().err
+
+
+def test_the_scripted_task_stays_clear_of_the_self_collision_keepout(grasp_episodes) -> None:  # noqa: ANN001
+    """The keep-out must not cut into the workspace the task uses: every pose the scripted operator's
+    episodes visit, leader and follower, lies outside the keep-out planes' soft walls (where the limiter
+    changes nothing)."""
+    from services.arm_driver.control import load_robot_config
+
+    robot = load_robot_config("omx")
+    normals, offsets = robot.keepout_planes()
+    assert len(offsets)
+    nearest = min(float((offsets - ep.leader["pos"] @ normals.T).min()) for ep, _ in grasp_episodes.values())
+    nearest = min(nearest, *(float((offsets - ep.follower["pos"] @ normals.T).min())
+                            for ep, _ in grasp_episodes.values()))
+    print(f"nearest approach of the scripted episodes to a keep-out plane: {nearest:.3f} rad")
+    assert nearest > robot.walls.margin, f"the task reaches {nearest:.3f} rad from a keep-out plane"

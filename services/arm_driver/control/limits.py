@@ -126,6 +126,7 @@ class JointLimiter:
         decel = np.where(normals != 0, per_joint, np.inf).min(axis=1, initial=np.inf)
         decel[~np.isfinite(decel)] = 0.0
         self.plane_two_a = np.broadcast_to(2.0 * w.brake * decel, planes).copy()
+        self._plane_floor = -self.plane_two_a * w.margin  # the early-return test's threshold (enforce)
         self.plane_dist = np.zeros(planes)  # distance (rad) to each plane, < 0 past it
         self.plane_speed = np.zeros(planes)  # speed toward it, rad/s along the normal
         self.plane_active = np.zeros(planes)  # 1.0 where a plane's wall or its braking envelope acted
@@ -162,7 +163,9 @@ class JointLimiter:
         np.maximum(t, pen, out=t)
         np.greater(t, 0.0, out=self._need)
         need = np.count_nonzero(self._need)
-        if self.n_planes:  # the same necessary condition along each plane's normal
+        if self.n_planes:  # along each plane's normal: v^2 - 2*a_b*d > -2*a_b*m, implied by d < m and by
+            # v^2 > 2*a_b*d, so the full path never misses a plane it must act on (where the looser test
+            # takes it for nothing, that path adds exact zeros)
             pd, pv, pt, ppen = self.plane_dist, self.plane_speed, self._pt, self._ppen
             np.matmul(pos, self._normals_t, out=pt)
             np.subtract(self.plane_off, pt, out=pd)
@@ -170,9 +173,7 @@ class JointLimiter:
             np.multiply(pv, pv, out=pt)
             np.multiply(self.plane_two_a, pd, out=ppen)
             pt -= ppen
-            np.subtract(self.margin, pd, out=ppen)
-            np.maximum(pt, ppen, out=pt)
-            np.greater(pt, 0.0, out=self._pneed)
+            np.greater(pt, self._plane_floor, out=self._pneed)
             need += np.count_nonzero(self._pneed)
         if not need:
             if self._engaged:
