@@ -214,6 +214,28 @@ def test_chunk_gate_bounds_velocity_and_torque_references(kw, reason) -> None:  
     assert check_chunk(chunk(**kw), BOUNDED, now_ns=1_000_000_000) == reason
 
 
+# a keep-out plane j1 + j2 <= 1 (unit normal, offset 1/sqrt(2)) with the gate's margin 0.05 rad past it
+KEPT_OUT = dataclasses.replace(LIM, margin=0.05, keepout_normals=np.array([[1.0, 1.0]]) / np.sqrt(2),
+                               keepout_offsets=np.array([1.0 / np.sqrt(2)]))
+
+
+@pytest.mark.parametrize(
+    ("rows", "reason"),
+    [
+        ([[0.5, 0.5]], None),  # on the plane
+        ([[0.5, 0.5 + 0.05 * np.sqrt(2) * 0.99]], None),  # inside the margin past it
+        ([[0.0, 0.0], [0.5, 0.5 + 0.05 * np.sqrt(2) * 1.01]], "self_collision"),  # one row beyond the margin
+        ([[0.9, 0.9]], "self_collision"),  # inside the joint box, deep in the keep-out
+        ([[-1.0, 1.0]], None),  # at the joint limits, clear of the plane
+    ],
+)
+def test_chunk_gate_rejects_positions_inside_the_keepout(rows, reason) -> None:  # noqa: ANN001
+    ref = np.zeros((len(rows), 3, 2))
+    ref[:, 0, :] = rows
+    assert check_chunk(chunk(ref=ref), KEPT_OUT, now_ns=1_000_000_000) == reason
+    assert check_chunk(chunk(ref=ref, fields=["pos"]), KEPT_OUT, now_ns=1_000_000_000) == reason
+
+
 def test_arm_limits_come_from_the_robot_config() -> None:
     from services.arm_driver.config import ChunkConfig
     from services.arm_driver.control import load_robot_config
@@ -223,6 +245,9 @@ def test_arm_limits_come_from_the_robot_config() -> None:
     np.testing.assert_allclose(lim.vel_max, 1.1 * robot.array("vel_limit"))
     np.testing.assert_allclose(lim.tau_max, 1.1 * robot.array("k_t") * robot.array("current_limit"))
     assert lim.joints == robot.joints and lim.margin == ChunkConfig().limit_margin
+    normals, offsets = robot.keepout_planes()
+    assert len(offsets) and np.array_equal(lim.keepout_normals, normals)
+    assert np.array_equal(lim.keepout_offsets, offsets)
 
 
 def test_chunk_gate_rejects_wrong_shape_from_a_lax_sender() -> None:

@@ -185,9 +185,13 @@ def test_controller_imports_neither_zenoh_nor_mujoco():
 
 
 def test_limiter_pushes_back_past_the_velocity_limit(omx_cfg):
+    import dataclasses
+
     from services.arm_driver.control import JointLimiter
 
-    lim = JointLimiter(omx_cfg, 2)
+    # the velocity limit alone: every joint at 0.9 * vel_limit toward the self-collision keep-out would
+    # (rightly) engage its braking envelope
+    lim = JointLimiter(dataclasses.replace(omx_cfg, keepout=()), 2)
     vmax = omx_cfg.array("vel_limit")
     pos = np.zeros((2, 5))
     vel = np.stack([vmax * 0.9, -vmax * 1.5])  # row 0 under the limit, row 1 over it (negative direction)
