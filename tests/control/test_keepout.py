@@ -18,6 +18,7 @@ import pytest
 from common.errors import ConfigError
 from services.arm_driver.control import JointLimiter, PairController, load_robot_config
 from services.arm_driver.control import fast as fast_mod
+from services.arm_driver.control.limits import PLANE_BRAKE_MARGIN
 from sim.self_collision import SelfContactProbe
 
 OMX = load_robot_config("omx")
@@ -127,7 +128,8 @@ def reference(cfg, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray) -> np.
         tau[j] -= cfg.vel_limit_damping * max(abs(vel[j]) - g.vel_limit, 0.0) * sv
     for n, pen, v, over in planes:
         moving = np.clip(np.sign(n) * vel / w.brake_band, 0.0, 1.0)
-        tau -= (w.kp * pen + w.kd * v * (1.0 if pen > 0 else 0.0)) * n + over * moving * np.sign(n) * cap
+        brake = min(1.0, PLANE_BRAKE_MARGIN * w.brake) * cap
+        tau -= (w.kp * pen + w.kd * v * (1.0 if pen > 0 else 0.0)) * n + over * moving * np.sign(n) * brake
     return tau
 
 

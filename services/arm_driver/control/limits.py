@@ -53,13 +53,17 @@ v_k = N_k . vel (per arm row, K planes):
     per joint j, with s_kj = sign(N_kj):   t_in = max(s_kj * desired_j, 0)
     desired_j += s_kj * t_in * (kept_k - 1)                                     the law's push fades
     w_kj   = clip(s_kj * vel_j / walls.brake_band, 0, 1)                        joint j moving toward it
-    desired_j -= (walls.kp * pen + walls.kd * v_k * [pen > 0]) * N_kj + over * w_kj * s_kj * tau_cap_j
+    desired_j -= (walls.kp * pen + walls.kd * v_k * [pen > 0]) * N_kj + over * w_kj * s_kj * tau_b,j
+    tau_b,j = min(1, PLANE_BRAKE_MARGIN * walls.brake) * tau_cap_j                 the braking torque
 
 The fade is per joint (every joint's push toward the plane, not the push along N_k), so the per-joint current
 cap that clips last cannot turn a law pushing along the plane into a push through it; the braking torque is
-per joint for the same reason, and only on the joints that carry the approach: full braking of a joint that
-is not moving toward the plane would only shove its neighbours through their own limits (the inertia coupling
-of the links), which the worst-chunk test showed where the plane meets j4's upper limit. Order within a
+per joint for the same reason, only on the joints that carry the approach, and a few times what the envelope
+counts on rather than the full torque: the envelope counts on the weakest joint alone (a plane's normal may be
+nearly along a joint whose brake moves it little), so it starts braking early, and a joint braked at its full
+torque shoves its neighbours through their own limits by the links' inertia coupling (the worst-chunk test
+showed j4 past its upper limit where the plane meets it, and j2 and j3 past their lower ones when the arm
+swung up from there). Order within a
 tick: over-speed fade, keep-out fade, joint walls and the over-speed damper, keep-out spring, damper and
 braking (the compiled tick does the same). A plane whose wall and envelope are not reached (d_k >= m and
 v_k^2 <= 2*a_b,k*d_k) changes nothing, and takes part in the early return like a joint.
@@ -70,6 +74,10 @@ from __future__ import annotations
 import numpy as np
 
 from services.arm_driver.control.config import RobotConfig
+
+# How many times the deceleration its envelope counts on (walls.brake of the full torque) a keep-out plane's
+# braking asks for: enough to hold the envelope with a heavier arm and gravity, short of the full torque.
+PLANE_BRAKE_MARGIN = 3.0
 
 
 class JointLimiter:
@@ -118,10 +126,13 @@ class JointLimiter:
         self.normals = normals
         self._normals_t = np.ascontiguousarray(normals.T)
         self.plane_sign = np.sign(normals)  # which way each joint moves toward the plane
-        self.plane_brake = self.plane_sign * self.tau_cap[0]  # [K, J] the full braking torque per joint
+        # [K, J] the braking torque per joint: PLANE_BRAKE_MARGIN times what the envelope counts on, not the
+        # full torque (a joint braked at its full torque shoves its neighbours through their own limits)
+        self.plane_brake = self.plane_sign * self.tau_cap[0] * min(1.0, PLANE_BRAKE_MARGIN * w.brake)
         self.plane_off = np.broadcast_to(offsets, planes).copy()
-        # the deceleration along the normal that braking guarantees when any one of its joints carries the
-        # approach: min_j |N_kj| * tau_cap_j / J_n_j over the joints it bounds
+        # the deceleration along the normal that braking gives when any one of its joints carries the
+        # approach: min_j |N_kj| * tau_cap_j / J_n_j over the joints it bounds (walls.brake of it is what
+        # the envelope counts on)
         per_joint = np.abs(normals) * (self.tau_cap[0] / cfg.array("j_n"))
         decel = np.where(normals != 0, per_joint, np.inf).min(axis=1, initial=np.inf)
         decel[~np.isfinite(decel)] = 0.0
