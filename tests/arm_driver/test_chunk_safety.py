@@ -29,7 +29,7 @@ from common import keys, xm430
 from common.messages import ActionChunk, Command, JointStateBlock
 from common.transport import TypedPublisher, TypedSubscriber, query_status
 from services.arm_driver.config import ChunkConfig
-from services.arm_driver.control import load_robot_config
+from services.arm_driver.control import JointLimiter, load_robot_config
 from sim.self_collision import SelfContactProbe
 
 RIG, ARM = "omx", "main"
@@ -230,12 +230,20 @@ def test_worst_valid_chunks_keep_the_follower_within_its_limits(link) -> None:  
         cur = np.concatenate([b.follower.i_cmd for b in blocks])
         excursion = np.maximum(pos - HI, LO - pos).max(axis=0)  # > 0: past a limit
         past_plane = float((pos @ NORMALS.T - OFFSETS).max())  # > 0: past the keep-out plane
+        # samples where the plane's wall or braking envelope could act (the limiter's own test, on the
+        # reported state): where none could, nothing the keep-out does explains an excursion
+        lim = JointLimiter(ROBOT, 1)
+        vel = np.concatenate([b.follower.vel for b in blocks])
+        dist, speed = OFFSETS - pos @ NORMALS.T, vel @ NORMALS.T
+        engaged = int(np.sum((speed**2 - lim.plane_two_a[0] * dist > -lim.plane_two_a[0] * ROBOT.walls.margin)
+                             .any(axis=1)))
         clearance = min(probe.min_clearance(q) for q in pos[::5])  # the reported pose every 5 ms
         report[pattern] = (excursion.max(), (np.abs(cur).max(axis=0) / CURRENT_LIMIT).max(), past_plane,
                            clearance)
         print(f"{pattern:>18}: largest excursion {excursion.max():+.4f} rad (per joint "
               f"{np.round(excursion, 4)}), past the keep-out {past_plane:+.4f} rad, link clearance "
-              f"{clearance * 1e3:+.1f} mm, peak |i_cmd| / cap {report[pattern][1]:.3f}")
+              f"{clearance * 1e3:+.1f} mm, peak |i_cmd| / cap {report[pattern][1]:.3f}, keep-out could "
+              f"act at {engaged} of {len(pos)} samples")
         assert np.all(excursion <= 0.0), f"{pattern}: past a limit by {np.round(excursion, 4)}"
         assert past_plane <= 0.0, f"{pattern}: {past_plane:.4f} rad past the keep-out plane"
         assert clearance > 0.0, f"{pattern}: the arm's links touched ({clearance * 1e3:+.1f} mm)"
