@@ -89,8 +89,9 @@ def test_a_config_without_keepout_planes_has_none(tmp_path) -> None:  # noqa: AN
 
 
 def reference(cfg, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray) -> np.ndarray:  # noqa: ANN001
-    """control/limits.py's docstring for one arm row, scalar by scalar: over-speed fade, keep-out fade, joint
-    walls and over-speed damper, keep-out spring, damper and braking."""
+    """control/limits.py's docstring for one arm row, scalar by scalar: over-speed fade, keep-out fade,
+    keep-out spring, damper and braking, then the joint walls (which fade that push too) and the over-speed
+    damper."""
     w = cfg.walls
     tau = desired.copy()
     normals, offsets = cfg.keepout_planes()
@@ -113,6 +114,10 @@ def reference(cfg, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray) -> np.
             t_in = max(s * tau[j], 0.0)
             tau[j] += s * t_in * (kept - 1)
         planes.append((n, pen, v, over))
+    for n, pen, v, over in planes:
+        moving = np.clip(np.sign(n) * vel / w.brake_band, 0.0, 1.0)
+        brake = min(1.0, PLANE_BRAKE_MARGIN * w.brake) * cap
+        tau -= (w.kp * pen + w.kd * v * (1.0 if pen > 0 else 0.0)) * n + over * moving * np.sign(n) * brake
     for j, g in enumerate(cfg.gains):
         a_b = w.brake * cap[j] / g.j_n
         mid, half = 0.5 * (g.pos_min + g.pos_max), 0.5 * (g.pos_max - g.pos_min)
@@ -126,10 +131,6 @@ def reference(cfg, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray) -> np.
         tau[j] += s * (kept - t_in - w.kp * pen - cap[j] * over) - w.kd * vel[j] * (1.0 if pen > 0 else 0.0)
         sv = math.copysign(1.0, vel[j]) if vel[j] != 0 else 0.0
         tau[j] -= cfg.vel_limit_damping * max(abs(vel[j]) - g.vel_limit, 0.0) * sv
-    for n, pen, v, over in planes:
-        moving = np.clip(np.sign(n) * vel / w.brake_band, 0.0, 1.0)
-        brake = min(1.0, PLANE_BRAKE_MARGIN * w.brake) * cap
-        tau -= (w.kp * pen + w.kd * v * (1.0 if pen > 0 else 0.0)) * n + over * moving * np.sign(n) * brake
     return tau
 
 

@@ -225,7 +225,7 @@ static void law(Kernel *k) {
 /* -- limiter (limits.JointLimiter): kept as one function so a change there ports here in one place ----------
  * limits.py's module docstring has the equations (walls the law cannot push through, the braking envelope,
  * over-speed, the keep-out planes); this is the same arithmetic per element, in numpy's order: over-speed
- * fade, keep-out fade, joint walls and the over-speed damper, keep-out spring, damper and braking. numpy takes
+ * fade, keep-out fade, keep-out spring, damper and braking, joint walls and the over-speed damper. numpy takes
  * its full path for every joint and plane when any of them needs it; for a joint or a (row, plane) that does
  * not (outside its walls, under vel_limit, inside the envelope) that path adds exact zeros, so skipping it
  * here gives the same numbers. */
@@ -284,6 +284,26 @@ static void limiter_enforce(Kernel *k, double *desired) {
             }
         }
     }
+    /* keep-out spring and damper along each normal, braking of the joints moving toward a plane: before the
+     * joint walls, which fade this push like the law's (a keep-out never shoves a joint through its limit) */
+    for (int r = 0; r < 2; r++) {
+        double *dr = desired + r * n;
+        for (int q = 0; q < np_; q++) {
+            const int y = r * np_ + q;
+            if (!pneed[y]) continue;
+            const double *nq = k->normals + q * n, *bq = k->plane_brake + q * n, *sq = k->plane_sign + q * n;
+            const double *v = k->vel + r * n;
+            const double push = pen_of[y] * k->wall_kp + k->plane_speed[y] * k->wall_kd * wall_of[y];
+            const double over = k->plane_braking[y];
+            for (int j = 0; j < n; j++) dr[j] -= push * nq[j];
+            for (int j = 0; j < n; j++) { /* braking, on the joints moving toward the plane */
+                double w = np_min(np_max(v[j] * sq[j] * inv_band, 0.0), 1.0);
+                w *= bq[j];
+                w *= over;
+                dr[j] -= w;
+            }
+        }
+    }
     /* joint walls */
     for (int x = 0; x < 2 * k->n; x++) {
         if (!need[x]) {
@@ -313,25 +333,6 @@ static void limiter_enforce(Kernel *k, double *desired) {
         t = np_max(fabs(v) - k->vel_limit[x], 0.0);
         k->active[x] = np_max(np_max(in_wall, np_sign(t)), np_sign(over));
         desired[x] += copysign(t, v) * -k->vel_damping;
-    }
-    /* keep-out spring and damper along each normal, braking of the joints moving toward a plane */
-    for (int r = 0; r < 2; r++) {
-        double *dr = desired + r * n;
-        for (int q = 0; q < np_; q++) {
-            const int y = r * np_ + q;
-            if (!pneed[y]) continue;
-            const double *nq = k->normals + q * n, *bq = k->plane_brake + q * n, *sq = k->plane_sign + q * n;
-            const double *v = k->vel + r * n;
-            const double push = pen_of[y] * k->wall_kp + k->plane_speed[y] * k->wall_kd * wall_of[y];
-            const double over = k->plane_braking[y];
-            for (int j = 0; j < n; j++) dr[j] -= push * nq[j];
-            for (int j = 0; j < n; j++) { /* braking, on the joints moving toward the plane */
-                double w = np_min(np_max(v[j] * sq[j] * inv_band, 0.0), 1.0);
-                w *= bq[j];
-                w *= over;
-                dr[j] -= w;
-            }
-        }
     }
 }
 

@@ -64,9 +64,12 @@ nearly along a joint whose brake moves it little), so it starts braking early, a
 torque shoves its neighbours through their own limits by the links' inertia coupling (the worst-chunk test
 showed j4 past its upper limit where the plane meets it, and j2 and j3 past their lower ones when the arm
 swung up from there). Order within a
-tick: over-speed fade, keep-out fade, joint walls and the over-speed damper, keep-out spring, damper and
-braking (the compiled tick does the same). A plane whose wall and envelope are not reached (d_k >= m and
-v_k^2 <= 2*a_b,k*d_k) changes nothing, and takes part in the early return like a joint.
+tick: over-speed fade, keep-out fade, keep-out spring, damper and braking, then the joint walls and the
+over-speed damper (the compiled tick does the same). The planes push before the joint walls so that the walls
+fade the planes' push as they fade the law's: pushed after them, nothing held a plane's spring and braking
+(which move joints toward their lower limits) back from a joint's limit. A plane whose wall and envelope are
+not reached (d_k >= m and v_k^2 <= 2*a_b,k*d_k) changes nothing, and takes part in the early return like a
+joint.
 """
 
 from __future__ import annotations
@@ -206,7 +209,10 @@ class JointLimiter:
         tin *= s
         desired -= tin
         if self.n_planes:
+            # the planes' own push first, so the joint walls below fade it like the law's: a keep-out must
+            # never shove a joint through its limit (pushed after the walls, it did, by a few mrad)
             self._plane_fade(desired)
+            self._plane_push(vel, desired)
         # direction s of the nearest limit; depth into its soft wall, and the fraction of the law kept: 1 - r
         np.subtract(pos, self.mid, out=t)
         np.sign(t, out=s)
@@ -255,8 +261,6 @@ class JointLimiter:
         np.copysign(t, vel, out=t)
         t *= -self.vel_damping
         desired += t
-        if self.n_planes:
-            self._plane_push(vel, desired)
         return desired
 
     def _plane_fade(self, desired: np.ndarray) -> None:
