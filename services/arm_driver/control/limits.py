@@ -38,6 +38,38 @@ full motor torque. Motion away from a
 limit (t_in = 0, v_in < 0) is never touched. Far from the limits (pen = 0, over = 0) the law passes unchanged:
 a tick with every joint outside its walls (d >= m), under vel_limit and with vel^2 <= 2*a_b*d (a necessary
 condition for over > 0) returns after the distance check, so the common case costs a few operations.
+
+Self-collision keep-out: the arm folded onto itself (the OMX's wrist and fingers onto its base) is outside
+every joint's own range, so joint walls cannot stop it, and a contact the arm makes with itself at full
+current pushes a finger open harder than the gripper's capped current resists. The robot config lists
+keep-out planes (config.py [[keepout]]), the allowed side being N_k . q <= o_k with N_k a unit normal over the
+joints; each plane is a wall of the same kind, on the distance d_k = o_k - N_k . q and the speed toward it
+v_k = N_k . vel (per arm row, K planes):
+
+    pen, r, over   as above with d_k, v_k, and a_b,k = walls.brake * min_j |N_kj| * tau_cap_j / J_n,j over
+                   the joints it bounds (the deceleration along N_k that braking gives whichever of them
+                   carries the approach)
+    kept_k = (1 - r)(1 - over)
+    per joint j, with s_kj = sign(N_kj):   t_in = max(s_kj * desired_j, 0)
+    desired_j += s_kj * t_in * (kept_k - 1)                                     the law's push fades
+    w_kj   = clip(s_kj * vel_j / walls.brake_band, 0, 1)                        joint j moving toward it
+    desired_j -= (walls.kp * pen + walls.kd * v_k * [pen > 0]) * N_kj + over * w_kj * s_kj * tau_b,j
+    tau_b,j = min(1, PLANE_BRAKE_MARGIN * walls.brake) * tau_cap_j                 the braking torque
+
+The fade is per joint (every joint's push toward the plane, not the push along N_k), so the per-joint current
+cap that clips last cannot turn a law pushing along the plane into a push through it; the braking torque is
+per joint for the same reason, only on the joints that carry the approach, and a few times what the envelope
+counts on rather than the full torque: the envelope counts on the weakest joint alone (a plane's normal may be
+nearly along a joint whose brake moves it little), so it starts braking early, and a joint braked at its full
+torque shoves its neighbours through their own limits by the links' inertia coupling (the worst-chunk test
+showed j4 past its upper limit where the plane meets it, and j2 and j3 past their lower ones when the arm
+swung up from there). Order within a
+tick: over-speed fade, keep-out fade, keep-out spring, damper and braking, then the joint walls and the
+over-speed damper (the compiled tick does the same). The planes push before the joint walls so that the walls
+fade the planes' push as they fade the law's: pushed after them, nothing held a plane's spring and braking
+(which move joints toward their lower limits) back from a joint's limit. A plane whose wall and envelope are
+not reached (d_k >= m and v_k^2 <= 2*a_b,k*d_k) changes nothing, and takes part in the early return like a
+joint.
 """
 
 from __future__ import annotations
@@ -45,6 +77,10 @@ from __future__ import annotations
 import numpy as np
 
 from services.arm_driver.control.config import RobotConfig
+
+# How many times the deceleration its envelope counts on (walls.brake of the full torque) a keep-out plane's
+# braking asks for: enough to hold the envelope with a heavier arm and gravity, short of the full torque.
+PLANE_BRAKE_MARGIN = 3.0
 
 
 class JointLimiter:
@@ -85,6 +121,40 @@ class JointLimiter:
         self.braking = np.zeros(shape)  # `over` of the module docstring: 0..1, how hard the envelope brakes
         self._need = np.zeros(shape, dtype=bool)
         self._engaged = False  # whether the last tick took the full path (active/braking may be non-zero)
+        # keep-out planes (module docstring, "Self-collision keep-out"): unit normals N [K, J], offsets [K]
+        normals, offsets = cfg.keepout_planes()
+        planes = (rows, len(offsets))
+        self.n_planes = len(offsets)
+        self.plane_names = tuple(p.name for p in cfg.keepout)
+        self.normals = normals
+        self._normals_t = np.ascontiguousarray(normals.T)
+        self.plane_sign = np.sign(normals)  # which way each joint moves toward the plane
+        # [K, J] the braking torque per joint: PLANE_BRAKE_MARGIN times what the envelope counts on, not the
+        # full torque (a joint braked at its full torque shoves its neighbours through their own limits)
+        self.plane_brake = self.plane_sign * self.tau_cap[0] * min(1.0, PLANE_BRAKE_MARGIN * w.brake)
+        self.plane_off = np.broadcast_to(offsets, planes).copy()
+        # the deceleration along the normal that braking gives when any one of its joints carries the
+        # approach: min_j |N_kj| * tau_cap_j / J_n_j over the joints it bounds (walls.brake of it is what
+        # the envelope counts on)
+        per_joint = np.abs(normals) * (self.tau_cap[0] / cfg.array("j_n"))
+        decel = np.where(normals != 0, per_joint, np.inf).min(axis=1, initial=np.inf)
+        decel[~np.isfinite(decel)] = 0.0
+        self.plane_two_a = np.broadcast_to(2.0 * w.brake * decel, planes).copy()
+        self._plane_floor = -self.plane_two_a * w.margin  # the early-return test's threshold (enforce)
+        self.plane_dist = np.zeros(planes)  # distance (rad) to each plane, < 0 past it
+        self.plane_speed = np.zeros(planes)  # speed toward it, rad/s along the normal
+        self.plane_active = np.zeros(planes)  # 1.0 where a plane's wall or its braking envelope acted
+        self.plane_braking = np.zeros(planes)  # 0..1: how hard its envelope brakes
+        self._pt = np.zeros(planes)
+        self._ppen = np.zeros(planes)
+        self._pkeep = np.zeros(planes)
+        self._pwall = np.zeros(planes)
+        self._pneed = np.zeros(planes, dtype=bool)
+        # column views made once (a slice builds a view object, and the tick must not allocate)
+        self._pcols = [tuple(a[:, k:k + 1] for a in (self._pkeep, self._pt, self.plane_braking))
+                       for k in range(self.n_planes)]
+        self._prows = [(self.plane_sign[k], self.normals[k], self.plane_brake[k])
+                       for k in range(self.n_planes)]
 
     def enforce(self, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray, dt: float) -> np.ndarray:  # noqa: ARG002
         """Apply the walls, the braking envelope and the over-speed damper to `desired` (N*m) in place."""
@@ -106,10 +176,25 @@ class JointLimiter:
         np.subtract(self.margin, d, out=pen)
         np.maximum(t, pen, out=t)
         np.greater(t, 0.0, out=self._need)
-        if not np.count_nonzero(self._need):
+        need = np.count_nonzero(self._need)
+        if self.n_planes:  # along each plane's normal: v^2 - 2*a_b*d > -2*a_b*m, implied by d < m and by
+            # v^2 > 2*a_b*d, so the full path never misses a plane it must act on (where the looser test
+            # takes it for nothing, that path adds exact zeros)
+            pd, pv, pt, ppen = self.plane_dist, self.plane_speed, self._pt, self._ppen
+            np.matmul(pos, self._normals_t, out=pt)
+            np.subtract(self.plane_off, pt, out=pd)
+            np.matmul(vel, self._normals_t, out=pv)
+            np.multiply(pv, pv, out=pt)
+            np.multiply(self.plane_two_a, pd, out=ppen)
+            pt -= ppen
+            np.greater(pt, self._plane_floor, out=self._pneed)
+            need += np.count_nonzero(self._pneed)
+        if not need:
             if self._engaged:
                 self.active.fill(0.0)
                 self.braking.fill(0.0)
+                self.plane_active.fill(0.0)
+                self.plane_braking.fill(0.0)
                 self._engaged = False
             return desired
         self._engaged = True
@@ -123,6 +208,11 @@ class JointLimiter:
         tin *= keep
         tin *= s
         desired -= tin
+        if self.n_planes:
+            # the planes' own push first, so the joint walls below fade it like the law's: a keep-out must
+            # never shove a joint through its limit (pushed after the walls, it did, by a few mrad)
+            self._plane_fade(desired)
+            self._plane_push(vel, desired)
         # direction s of the nearest limit; depth into its soft wall, and the fraction of the law kept: 1 - r
         np.subtract(pos, self.mid, out=t)
         np.sign(t, out=s)
@@ -172,6 +262,61 @@ class JointLimiter:
         t *= -self.vel_damping
         desired += t
         return desired
+
+    def _plane_fade(self, desired: np.ndarray) -> None:
+        """Keep-out, first half: per plane its depth, braking and the fraction of the law kept; then every
+        joint's push toward the plane (sign(N_kj) * desired_j > 0) fades by that fraction. Per joint and not
+        along the normal, so that the current cap, which clips joint by joint, cannot turn a law pushing
+        along the plane into a push through it."""
+        pd, pt, pen, keep, wall = self.plane_dist, self._pt, self._ppen, self._pkeep, self._pwall
+        np.subtract(self.margin, pd, out=pen)
+        np.maximum(pen, 0.0, out=pen)
+        np.sign(pen, out=wall)
+        np.multiply(pen, -1.0 / self.margin, out=keep)
+        keep += 1.0
+        np.maximum(keep, 0.0, out=keep)
+        np.maximum(pd, 0.0, out=pt)
+        pt *= self.plane_two_a
+        np.sqrt(pt, out=pt)
+        over = self.plane_braking
+        np.subtract(self.plane_speed, pt, out=over)
+        over *= self.inv_band
+        np.maximum(over, 0.0, out=over)
+        np.minimum(over, 1.0, out=over)
+        np.subtract(1.0, over, out=pt)
+        keep *= pt
+        keep -= 1.0  # now kept - 1: what the law's push toward the plane is multiplied by and added
+        np.sign(over, out=pt)
+        np.maximum(wall, pt, out=self.plane_active)
+        tin = self._tin
+        for k in range(self.n_planes):
+            keep_k, sign_k = self._pcols[k][0], self._prows[k][0]
+            np.multiply(sign_k, desired, out=tin)
+            np.maximum(tin, 0.0, out=tin)
+            tin *= keep_k
+            tin *= sign_k
+            desired += tin
+
+    def _plane_push(self, vel: np.ndarray, desired: np.ndarray) -> None:
+        """Keep-out, second half: each plane's spring (kp * depth) and damper (kd * speed, inside the wall)
+        along its normal, and the braking torque of every joint it bounds that moves toward it."""
+        pt, t = self._pt, self._t
+        np.multiply(self._ppen, self.wall_kp, out=pt)
+        np.multiply(self.plane_speed, self.wall_kd, out=self._pkeep)
+        self._pkeep *= self._pwall
+        pt += self._pkeep
+        for k in range(self.n_planes):
+            _, push_k, over_k = self._pcols[k]
+            sign_k, normal_k, brake_k = self._prows[k]
+            np.multiply(push_k, normal_k, out=t)
+            desired -= t
+            np.multiply(vel, sign_k, out=t)
+            t *= self.inv_band
+            np.maximum(t, 0.0, out=t)
+            np.minimum(t, 1.0, out=t)
+            t *= brake_k
+            t *= over_k
+            desired -= t
 
     def clip_current(self, current: np.ndarray) -> np.ndarray:
         np.maximum(current, self._neg_current_limit, out=current)
