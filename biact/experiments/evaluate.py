@@ -363,7 +363,9 @@ class EvalRig:
                     trace: dict[str, list] | None = None,
                     gripper_trace: dict[str, list] | None = None) -> EpisodeResult:
         """One autonomous episode in lockstep (see the module docstring). `trace`, if given, receives the
-        follower's measured positions per tick ("follower_pos") for fidelity checks; `gripper_trace` every
+        follower's measured positions per tick ("follower_pos") and the reference the autonomous law ran
+        ("reference_pos", NaN while another law runs) and the distance of its tool centre point from the
+        object's centre ("ee_object_m") for fidelity checks; `gripper_trace` every
         10 ms from the switch on: "t" (s), the follower gripper's "tau" (its RFOB estimate, what the policy
         sees), "tau_true" (MuJoCo's contact torque on it), "pos" (rad), "held" (1 while both fingers touch
         the object)."""
@@ -376,6 +378,12 @@ class EvalRig:
         true_tau = np.zeros(len(self.joints))
         task, world = session.task, self.world
 
+        ee_site = -1
+        if trace is not None:
+            import mujoco
+
+            ee_site = mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_SITE, f"{self.fname}_ee")
+
         def on_tick() -> None:
             if counts["k"] == 0 and isinstance(policy, ReplayPolicy):
                 policy.start_ns = session.rig.now_ns()
@@ -385,6 +393,13 @@ class EvalRig:
                 counts["pos_only" if p.pos_only else "bilateral"] += 1
             if trace is not None:
                 trace.setdefault("follower_pos", []).append(p.fp.copy())
+                # the reference the law ran this tick (NaN outside the autonomous law: hold has none)
+                live = p.law == "autonomous"
+                trace.setdefault("reference_pos", []).append(
+                    p.controller.ref_pos.copy() if live else np.full(len(self.joints), np.nan))
+                if ee_site >= 0:  # the follower's tool centre point from the object's centre (m)
+                    trace.setdefault("ee_object_m", []).append(float(np.linalg.norm(
+                        world.data.site_xpos[ee_site] - task.object_position(world))))
             if on_frame is not None and k % frame_every == 0:
                 r = self.video_renderer()
                 r.set_state(world.qpos)
