@@ -10,12 +10,16 @@ Two checks, side by side for every checkpoint given:
   one sees whether the predicted gripper closes and squeezes at all.
 * `closedloop` (lockstep sim, the `biact eval` path): trials of each checkpoint under an execution mode:
   `as-trained` (its chunks as they come: full chunks run the bilateral follower law, position-only chunks the
-  position law) or `pos-only` (a full checkpoint's chunks stripped to their angles, so the same predicted
-  angles run under the position law). If a force model does as well as the position-only model once its
-  angles run under the position law, the difference lies in the execution, not in what was learned. Per
-  trial it prints the outcome, the contact figures and the gripper: the lowest predicted angle (row 0 of every
-  chunk), the follower's lowest angle, the largest predicted squeeze, and the arm's tracking error (follower
-  against the executed reference, joints 1-4, median over the autonomous ticks).
+  position law), `pos-only` (a full checkpoint's chunks stripped to their angles, so the same predicted
+  angles run under the position law) or `path-vel` (the bilateral law, with the derivative of the
+  predicted angles as the velocity reference instead of the predicted velocity rows, as the position law
+  gets it: the arm driver's [rigs.<rig>.chunks] path_velocity). `--robot-config` runs
+  the trials with another controller config (e.g. other follower gains). If a force model does as well as
+  the position-only model once its angles run under the position law, the difference lies in the execution,
+  not in what was learned. Per trial it prints the outcome, the contact figures and the gripper: the lowest
+  predicted angle (row 0 of every chunk), the follower's lowest angle, the largest predicted squeeze, the
+  arm's tracking error (follower against the executed reference, joints 1-4, median over the autonomous
+  ticks) and how close the follower's tool centre came to the object's centre.
 
     python -m benchmarks.force_diag openloop --checkpoint RUN/checkpoints/biact/seed0 \\
         RUN/checkpoints/biact-noforce/seed0 --episodes RUN/demos/omx/foam_ball_seed0002.mcap
@@ -43,7 +47,7 @@ from common.errors import BiactError
 
 log = logging.getLogger("force_diag")
 
-EXEC_MODES = ("as-trained", "pos-only")
+EXEC_MODES = ("as-trained", "pos-only", "path-vel")
 GRIPPER = -1  # the gripper is the last joint of the OpenMANIPULATOR-X
 
 
@@ -167,12 +171,12 @@ class LoggedPolicy:
         self.obs_pos.append(np.array(obs.arms[arm].pos, dtype=np.float64))
         self.obs_tau.append(np.array(obs.arms[arm].tau, dtype=np.float64))
         self.chunks.append(np.array(ch.ref[arm], dtype=np.float64))
-        if not self.pos_only:
-            return ch
-        ref = {a: np.ascontiguousarray(r.copy()) for a, r in ch.ref.items()}
-        for r in ref.values():
-            r[:, 1:, :] = 0.0
-        return dataclasses.replace(ch, fields=["pos"], ref=ref)
+        if self.pos_only:
+            ref = {a: np.ascontiguousarray(r.copy()) for a, r in ch.ref.items()}
+            for r in ref.values():
+                r[:, 1:, :] = 0.0
+            return dataclasses.replace(ch, fields=["pos"], ref=ref)
+        return ch
 
 
 def trial_figures(pol: LoggedPolicy, trace: dict[str, list]) -> dict[str, float]:
@@ -226,13 +230,17 @@ def _closed_loop(args: argparse.Namespace) -> int:
         runner = load_runner(Path(ck))
         cfg_chunks = execution_for(runner.meta)
         for mode in modes:
-            if mode == "pos-only" and list(runner.fields) == ["pos"]:
+            if mode in ("pos-only", "path-vel") and list(runner.fields) == ["pos"]:
                 continue  # already position-only: as-trained is the same thing
             pol = LoggedPolicy(runner, mode)
+            # path-vel: the arm driver's own option (ChunkConfig.path_velocity), chunks as they come
+            pv = cfg_chunks.path_velocity or mode == "path-vel"
+            chunks = dataclasses.replace(cfg_chunks, path_velocity=pv)
             label = f"{runner.cfg.variant}/{mode}"
             for obj in objects:
                 rig = EvalRig("pick_place", obj, runner.cfg.arms[0], render_size=tuple(args.render),
-                              chunk_cfg=cfg_chunks)
+                              chunk_cfg=chunks,
+                              robot_config=str(args.robot_config) if args.robot_config else None)
                 try:
                     check_compatible(pol, list(rig.joints), rig.cameras, str(ck))
                     for seed in seeds:
@@ -344,6 +352,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-s", type=float, default=12.0, help="closedloop: sim seconds per trial")
     parser.add_argument("--render", type=hw_size, default=(128, 224),
                         help="closedloop: camera render size HxW (the unimanual fast preset's)")
+    parser.add_argument("--robot-config", type=Path,
+                        help="closedloop: controller config TOML for the rig (default the robot's own)")
     parser.add_argument("--json", type=Path, help="write the figures as JSON")
     parser.add_argument("--plot", type=Path, help="closedloop: PNG of the gripper, predicted vs follower")
 

@@ -47,9 +47,14 @@ class Execution:
     threshold: float = 0.5  # ...or when fewer than threshold * k rows are left
     blend_s: float = 0.05  # takeover blend of a newer chunk (executor)
     ensemble_m: float = -1.0  # ACT temporal ensembling weight per chunk; < 0: off
+    # 1: full chunks run with their angle rows' derivative as the velocity reference (ChunkConfig
+    # path_velocity); 0: with their own velocity rows, as the paper's follower law takes them
+    path_velocity: float = 0.0
 
     def to_dict(self) -> dict[str, float]:
-        return {k: float(v) for k, v in asdict(self).items()}
+        # path_velocity only when on: an execution written before it existed keeps its dict (and the ids
+        # and ledger keys made from it)
+        return {k: float(v) for k, v in asdict(self).items() if k != "path_velocity" or v}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Execution:

@@ -491,6 +491,7 @@ def execution_for(meta: dict[str, Any] | None, chunk_cfg: Any = None, schedule: 
         cfg = ChunkConfig()
         if rec:
             cfg = dataclasses.replace(cfg, blend_s=float(rec["blend_s"]), ensemble_m=float(rec["ensemble_m"]),
+                                      path_velocity=bool(rec.get("path_velocity", 0.0)),
                                       schedule=ChunkSchedule(float(rec["replan_s"]), float(rec["threshold"])))
     if schedule is not None:
         cfg = dataclasses.replace(cfg, schedule=schedule)

@@ -58,24 +58,40 @@ class TimedChunk:
         return self.t0_ns + (self.ref.shape[0] - 1) * self.dt_ns
 
     @classmethod
-    def from_message(cls, msg) -> TimedChunk:
+    def from_message(cls, msg, *, path_velocity: bool = False) -> TimedChunk:
+        """path_velocity: a full chunk's velocity row is replaced by the derivative of its position rows,
+        as a position-only chunk's is (ChunkExecutor.path_velocity says why)."""
         ref = np.array(msg.ref, dtype=np.float64)  # copy: the decoded view is read-only and owned by Zenoh
         pos_only = list(msg.fields) == ["pos"]
         if pos_only:
             # A position-only chunk carries zeros in vel/tau; give the follower the derivative of its own
             # position path as feed-forward (still information from pos only) and no torque.
             ref[:, 1:, :] = 0.0
-            if ref.shape[0] > 1:
-                ref[:-1, 1, :] = np.diff(ref[:, 0, :], axis=0) / (msg.dt_ns * 1e-9)
+            _path_velocity(ref, msg.dt_ns)
+        elif path_velocity:
+            _path_velocity(ref, msg.dt_ns)
         return cls(int(msg.t0_ns), int(msg.dt_ns), ref, pos_only, int(msg.obs_t_ns), int(msg.seq),
                    str(msg.model))
+
+
+def _path_velocity(ref: np.ndarray, dt_ns: int) -> None:
+    """ref[:, 1] (velocity rows) = the forward difference of ref[:, 0] (positions); the last row 0."""
+    ref[:, 1, :] = 0.0
+    if ref.shape[0] > 1:
+        ref[:-1, 1, :] = np.diff(ref[:, 0, :], axis=0) / (dt_ns * 1e-9)
 
 
 class ChunkExecutor:
     """Turns a stream of chunks for one arm into a reference at each tick."""
 
     def __init__(self, n_joints: int, *, timeout_s: float = 0.3, blend_s: float = 0.05,
-                 ensemble_m: float | None = None, max_chunks: int = 100) -> None:
+                 ensemble_m: float | None = None, max_chunks: int = 100, path_velocity: bool = False) -> None:
+        """path_velocity: run full chunks with the derivative of their predicted angles as the velocity
+        reference instead of their own velocity rows. A model's velocity rows are regressed on their own and
+        need not agree with its angle rows: a tiny Bi-ACT's come out a fraction of its path's speed, and the
+        follower law's K_d*(v_ref - v) then brakes every motion toward the path (the follower lags the
+        angles it was given). The recorded leader's velocity is its angle's derivative, so this loses
+        nothing a consistent model predicts. The torque rows are used as they are."""
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
         if blend_s < 0:
@@ -84,6 +100,7 @@ class ChunkExecutor:
         self.timeout_ns = int(timeout_s * 1e9)
         self.blend_ns = int(blend_s * 1e9)
         self.ensemble_m = ensemble_m
+        self.path_velocity = bool(path_velocity)
         self.max_chunks = max(2, max_chunks) if ensemble_m is not None else 2
         self._inbox: deque[TimedChunk] = deque(maxlen=64)
         self._chunks: list[TimedChunk] = []  # oldest first

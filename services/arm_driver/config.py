@@ -4,7 +4,8 @@ allowed.
 
     [rigs.<rig>]        host, robot, backend ("sim" | "dynamixel"), task, pace, operator, world_rate_hz,
                         block, bus_io ("auto" | "sequential" | "concurrent")
-    [rigs.<rig>.chunks] timeout_s, blend_s, ensemble_m, limit_margin, ref_tolerance, replan_s, threshold
+    [rigs.<rig>.chunks] timeout_s, blend_s, ensemble_m, path_velocity, limit_margin, ref_tolerance, replan_s,
+                        threshold
     [rigs.<rig>.arms.<arm>]  leader_port, follower_port, leader_ids, follower_ids, baud
     [zenoh]             routers.<host> (the endpoint this driver connects to), multicast_scouting, tls
 """
@@ -33,6 +34,9 @@ class ChunkConfig:
     timeout_s: float = 0.3  # no chunk covering now for this long -> hold
     blend_s: float = 0.05  # a newer chunk fades in over this window (0: the paper's plain buffer)
     ensemble_m: float = -1.0  # >= 0: ACT temporal ensembling w_i = exp(-m*i); < 0: off
+    # full chunks run with the derivative of their angle rows as the velocity reference, not their own
+    # velocity rows (ChunkExecutor says why)
+    path_velocity: bool = False
     limit_margin: float = 0.02  # rad beyond the joint limits a chunk may reach before it is rejected
     # velocity and torque references may exceed vel_limit and K_t * current_limit by this fraction (a
     # model's regression noise around a demonstration that ran at the limit) before the chunk is rejected
@@ -103,6 +107,13 @@ def _num(
     return v
 
 
+def _flag(table: dict[str, Any], key: str, default: bool, file: str, where: str) -> bool:
+    v = table.get(key, default)
+    if not isinstance(v, bool):
+        raise ConfigError(file, f"{where}.{key}", f"got {v!r}", "true or false")
+    return v
+
+
 def _choice(
     table: dict[str, Any], key: str, default: str, allowed: tuple[str, ...], file: str, where: str
 ) -> str:
@@ -131,6 +142,7 @@ def parse_rig(raw: dict[str, Any], rig: str, file: str) -> RigConfig:
         timeout_s=_num(c, "timeout_s", 0.3, file, cw, 0.005, 60.0),
         blend_s=_num(c, "blend_s", 0.05, file, cw, 0.0, 5.0),
         ensemble_m=_num(c, "ensemble_m", -1.0, file, cw),
+        path_velocity=_flag(c, "path_velocity", False, file, cw),
         limit_margin=_num(c, "limit_margin", 0.02, file, cw, 0.0, 1.0),
         ref_tolerance=_num(c, "ref_tolerance", 0.1, file, cw, 0.0, 1.0),
         max_future_s=_num(c, "max_future_s", 5.0, file, cw, 0.0),

@@ -121,7 +121,7 @@ class ArmDriver:
         loop, or refused with the reason (also a counter name). The one way a chunk reaches a pair."""
         reason = check_chunk(msg, p.limits, now_ns)
         if reason is None:
-            p.executor.submit(TimedChunk.from_message(msg))
+            p.executor.submit(TimedChunk.from_message(msg, path_velocity=p.executor.path_velocity))
         elif reason not in NOT_FOR_THIS_PAIR:
             p.executor.note_refused(int(msg.obs_t_ns))
         return reason

@@ -60,7 +60,8 @@ def make_pair(index: int, arm: str, rig: RigConfig, robot: RobotConfig, leader: 
         follower=follower,
         controller=PairController(robot, dt=1.0 / rig.rate_hz),
         executor=ChunkExecutor(n, timeout_s=c.timeout_s, blend_s=c.blend_s,
-                               ensemble_m=c.ensemble_m if c.ensemble_m >= 0 else None),
+                               ensemble_m=c.ensemble_m if c.ensemble_m >= 0 else None,
+                               path_velocity=c.path_velocity),
         limits=arm_limits(rig.name, arm, robot, c),
         block=StateBlockAccumulator(index, n, out, n=rig.block),
     )

@@ -116,6 +116,27 @@ def test_position_only_chunk_gets_derived_velocity_and_no_torque():
     assert ex.pos_only
 
 
+def test_path_velocity_replaces_a_full_chunks_velocity_rows_and_keeps_its_torque():
+    """A model's velocity rows that disagree with its own angle rows (here a quarter of the path's speed, as
+    a tiny Bi-ACT's come out) reach the law as they are by default; with path_velocity the law gets the
+    angles' derivative instead, and the predicted torque stays."""
+
+    class Msg:
+        t0_ns, dt_ns, obs_t_ns, seq, model, fields = 0, 10 * MS, 0, 1, "m", ["pos", "vel", "tau"]
+        ref = ramp_chunk(0, slope=2.0).ref.astype(np.float32)
+        ref[:, 1, :] = 0.5  # the regressed velocity: a quarter of the path's 2 rad/s
+
+    for path_velocity, want_vel in ((False, 0.5), (True, 2.0)):
+        ex = ChunkExecutor(J, timeout_s=0.1, blend_s=0.0, path_velocity=path_velocity)
+        ex.submit(TimedChunk.from_message(Msg, path_velocity=ex.path_velocity))
+        assert ex.update(15 * MS) == Coverage.COVERED
+        np.testing.assert_allclose(ex.vel, want_vel, rtol=1e-5)
+        np.testing.assert_allclose(ex.tau, 0.5)
+        np.testing.assert_allclose(ex.pos, 0.03, rtol=1e-5)
+        assert not ex.pos_only
+    np.testing.assert_allclose(Msg.ref[:, 1, :], 0.5)  # the message's own array is never written
+
+
 def test_bad_parameters_are_refused():
     with pytest.raises(ValueError, match="timeout_s"):
         ChunkExecutor(J, timeout_s=0)

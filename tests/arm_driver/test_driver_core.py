@@ -267,6 +267,13 @@ def test_config_errors_name_file_field_and_allowed(tmp_path) -> None:  # noqa: A
     with pytest.raises(ConfigError, match="rigs.nope"):
         load_driver_config(path, "nope")
     assert dataclasses.is_dataclass(load_driver_config(driver_toml(tmp_path / "ok.toml"), "omx"))
+    ok = driver_toml(tmp_path / "pv.toml")
+    assert load_driver_config(ok, "omx").rig.chunks.path_velocity is False  # the paper's law by default
+    ok.write_text(ok.read_text().replace("blend_s = 0.02", "blend_s = 0.02\npath_velocity = true"))
+    assert load_driver_config(ok, "omx").rig.chunks.path_velocity is True
+    ok.write_text(ok.read_text().replace("path_velocity = true", 'path_velocity = "yes"'))
+    with pytest.raises(ConfigError, match=r"rigs.omx.chunks.path_velocity.*true or false"):
+        load_driver_config(ok, "omx")
 
 
 def _parked(driver, timeout: float = 5.0) -> int:  # noqa: ANN001

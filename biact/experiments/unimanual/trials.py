@@ -33,7 +33,8 @@ log = logging.getLogger("biact.unimanual")
 def execution_id(ex: Execution) -> str:
     """A short stable name of an execution setting (ledger keys, trace file names)."""
     body = json.dumps(ex.to_dict(), sort_keys=True)
-    return f"m{ex.ensemble_m:g}_r{ex.replan_s:g}_" + hashlib.sha256(body.encode()).hexdigest()[:6]
+    pv = "pv_" if ex.path_velocity else ""
+    return f"m{ex.ensemble_m:g}_r{ex.replan_s:g}_{pv}" + hashlib.sha256(body.encode()).hexdigest()[:6]
 
 
 @dataclass
@@ -62,7 +63,7 @@ def chunk_config(execution: dict[str, float]) -> Any:
     from services.arm_driver.config import ChunkConfig
 
     ex = Execution.from_dict(execution)
-    return ChunkConfig(blend_s=ex.blend_s, ensemble_m=ex.ensemble_m,
+    return ChunkConfig(blend_s=ex.blend_s, ensemble_m=ex.ensemble_m, path_velocity=bool(ex.path_velocity),
                        schedule=ChunkSchedule(ex.replan_s, ex.threshold))
 
 
