@@ -229,3 +229,33 @@ def test_recurrent_lstm_runs_closed_loop_in_lockstep(ckpt_lstm, tmp_path) -> Non
 
     with pytest.raises(BiactError, match="recurrent"):
         ev.execution_for(runner.meta, schedule=ChunkSchedule(replan_s=0.1))
+
+
+def test_path_velocity_keeps_the_follower_on_the_angles_when_the_velocity_rows_are_too_slow() -> None:
+    """A model's velocity rows regressed on their own, emulated: the teleop leader served as chunks with its
+    velocity rows at a quarter of their recorded value (a tiny Bi-ACT's come out at a fifth to a half of its
+    own path's speed), angles and torques untouched. The follower law's K_d*(v_ref - v) then brakes every
+    motion, and the follower falls off the angles it was served; with path_velocity the law gets the
+    angles' derivative, and the follower tracks the teleop follower as the unperturbed replay does."""
+    from services.arm_driver.config import ChunkConfig
+
+    ep, teleop_stages = ev.teleop_episode("pick_place", "foam_ball", 0, ARM)
+    rms: dict[bool, np.ndarray] = {}
+    for path_velocity in (False, True):
+        rig = ev.EvalRig("pick_place", "foam_ball", ARM, render_size=(72, 128),
+                         chunk_cfg=ChunkConfig(path_velocity=path_velocity))
+        try:
+            pol = ev.ReplayPolicy(ep, ARM)
+            pol._rows[:, 1, :] *= 0.25
+            trace: dict[str, list] = {}
+            r = rig.run_episode(pol, 0, label="slow-vel", trace=trace, max_s=ep.duration_s + 1.0)
+        finally:
+            rig.close()
+        assert r.law == "bilateral" and r.chunks_rejected == {}
+        fp = np.array(trace["follower_pos"])
+        n = min(len(fp), ep.n_ticks)
+        rms[path_velocity] = np.sqrt(((fp[:n] - ep.follower["pos"][:n]) ** 2).mean(axis=0))
+    # every joint falls off the teleop follower by more than the replay tolerance, and path_velocity
+    # brings all of them back inside it
+    assert (rms[True] < REPLAY_RMS_RAD).all(), rms[True]
+    assert rms[False].min() > REPLAY_RMS_RAD, rms[False]
