@@ -14,7 +14,8 @@ Two checks, side by side for every checkpoint given:
   angles run under the position law) or `path-vel` (the bilateral law, with the derivative of the
   predicted angles as the velocity reference instead of the predicted velocity rows, as the position law
   gets it: the arm driver's [rigs.<rig>.chunks] path_velocity). `--robot-config` runs
-  the trials with another controller config (e.g. other follower gains). If a force model does as well as
+  the trials with another controller config; `--arm-kp-scale` and `--arm-kf` derive one that changes the
+  follower law on joints 1-4 only (the gripper keeps the 4ch law). If a force model does as well as
   the position-only model once its angles run under the position law, the difference lies in the execution,
   not in what was learned. Per trial it prints the outcome, the contact figures and the gripper: the lowest
   predicted angle (row 0 of every chunk), the follower's lowest angle, the largest predicted squeeze, the
@@ -25,6 +26,9 @@ Two checks, side by side for every checkpoint given:
         RUN/checkpoints/biact-noforce/seed0 --episodes RUN/demos/omx/foam_ball_seed0002.mcap
     python -m benchmarks.force_diag closedloop --checkpoint RUN/checkpoints/biact/seed0 \\
         --exec as-trained,pos-only --objects foam_ball --seeds 500-504 --plot /tmp/grip.png
+    # the arm joints as the position law runs them, the gripper under the 4ch law with the predicted torque
+    python -m benchmarks.force_diag closedloop --checkpoint RUN/checkpoints/biact/seed0 \\
+        --exec path-vel --arm-kp-scale 2 --arm-kf 0 --objects foam_ball --seeds 500-509
 
 Closed-loop trials are lockstep, so their outcomes do not depend on the machine's load (only the wall time
 does). The open-loop figures are deterministic for a checkpoint and episode.
@@ -202,6 +206,34 @@ def trial_figures(pol: LoggedPolicy, trace: dict[str, list]) -> dict[str, float]
     return out
 
 
+def arm_gains_config(source: Path, out: Path, *, kp_scale: float, kf: float | None) -> Path:
+    """A copy of the robot config `source` with joints j1-j4 (not the gripper) changed: kp and kd times
+    kp_scale (2 = the follower's J_n/2*K_p of the 4ch law at the position law's J_n*K_p), and kf set when
+    given (0 = no force channel on the arm joints). Written to `out`; returns it."""
+    import re
+
+    from services.arm_driver.control import load_robot_config
+
+    text = source.read_text()
+    parts = re.split(r"(?m)^(?=\[)", text)
+    cfg = load_robot_config(source)
+    arm = {f"[joints.{j}]" for j in cfg.joints[:GRIPPER]}
+    g = {j: cfg.gains[i] for i, j in enumerate(cfg.joints)}
+
+    def edit(part: str) -> str:
+        head = part.split("\n", 1)[0].strip()
+        if head not in arm:
+            return part
+        gains = g[head[len("[joints."):-1]]
+        kf_line = f"kf = {kf if kf is not None else gains.kf!r}\n"
+        body = re.sub(r"(?m)^(kp|kd|kf)\s*=.*\n", "", part.split("\n", 1)[1])
+        return (f"{head}\nkp = {gains.kp * kp_scale!r}\nkd = {gains.kd * kp_scale!r}\n{kf_line}" + body)
+
+    out.write_text("".join(edit(p) for p in parts))
+    load_robot_config(out)  # the result must still be a valid config
+    return out
+
+
 def _seeds(text: str) -> list[int]:
     out: list[int] = []
     for part in text.split(","):
@@ -226,6 +258,17 @@ def _closed_loop(args: argparse.Namespace) -> int:
     seeds = _seeds(args.seeds)
     records: list[dict[str, Any]] = []
     traces: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+    robot_config = str(args.robot_config) if args.robot_config else None
+    if args.arm_kp_scale != 1.0 or args.arm_kf is not None:
+        import tempfile
+
+        from services.arm_driver.control import load_robot_config
+
+        src = Path(load_robot_config(robot_config or "omx").source)
+        tmp = Path(tempfile.mkdtemp(prefix="force_diag_")) / "robot.toml"
+        robot_config = str(arm_gains_config(src, tmp, kp_scale=args.arm_kp_scale, kf=args.arm_kf))
+        log.info("robot config %s: arm kp, kd x %g, arm kf %s", robot_config, args.arm_kp_scale,
+                 "as configured" if args.arm_kf is None else f"{args.arm_kf:g}")
     for ck in args.checkpoint:
         runner = load_runner(Path(ck))
         cfg_chunks = execution_for(runner.meta)
@@ -240,7 +283,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
             for obj in objects:
                 rig = EvalRig("pick_place", obj, runner.cfg.arms[0], render_size=tuple(args.render),
                               chunk_cfg=chunks,
-                              robot_config=str(args.robot_config) if args.robot_config else None)
+                              robot_config=robot_config)
                 try:
                     check_compatible(pol, list(rig.joints), rig.cameras, str(ck))
                     for seed in seeds:
@@ -354,6 +397,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="closedloop: camera render size HxW (the unimanual fast preset's)")
     parser.add_argument("--robot-config", type=Path,
                         help="closedloop: controller config TOML for the rig (default the robot's own)")
+    parser.add_argument("--arm-kp-scale", type=float, default=1.0,
+                        help="closedloop: multiply kp and kd of joints 1-4 (2: the follower law's position "
+                        "loop as stiff as the position law's)")
+    parser.add_argument("--arm-kf", type=float,
+                        help="closedloop: kf of joints 1-4 (0: no force channel there)")
     parser.add_argument("--json", type=Path, help="write the figures as JSON")
     parser.add_argument("--plot", type=Path, help="closedloop: PNG of the gripper, predicted vs follower")
 
