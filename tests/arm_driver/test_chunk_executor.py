@@ -140,3 +140,20 @@ def test_path_velocity_replaces_a_full_chunks_velocity_rows_and_keeps_its_torque
 def test_bad_parameters_are_refused():
     with pytest.raises(ValueError, match="timeout_s"):
         ChunkExecutor(J, timeout_s=0)
+
+
+def test_an_execution_without_path_velocity_keeps_its_dict_and_id():
+    """Executions written before path_velocity existed (checkpoints' config.json, the unimanual ledger's
+    trial keys) must read back and name the same; one with it on is another execution, and says so."""
+    from biact.experiments.unimanual.trials import chunk_config, execution_id
+    from policy_server.variants import ACT_EXECUTION, Execution
+
+    old = {"replan_s": 0.1, "threshold": 0.5, "blend_s": 0.05, "ensemble_m": 0.1}
+    assert ACT_EXECUTION.to_dict() == old
+    assert Execution.from_dict(old) == ACT_EXECUTION
+    on = Execution.from_dict({**old, "path_velocity": 1.0})
+    assert on.to_dict() == {**old, "path_velocity": 1.0}
+    assert execution_id(ACT_EXECUTION) == "m0.1_r0.1_7ad537"  # as the fast preset's ledgers wrote it
+    assert execution_id(on).startswith("m0.1_r0.1_pv_") and execution_id(on) != execution_id(ACT_EXECUTION)
+    assert chunk_config(on.to_dict()).path_velocity is True
+    assert chunk_config(old).path_velocity is False
