@@ -108,11 +108,17 @@ def _open_loop(args: argparse.Namespace) -> int:
             row0: dict[int, np.ndarray] = {}
             res = score(ep, _predictor(runner, ep, row0), k=cfg.chunk_size, fields=runner.fields,
                         stride=args.stride, model=runner.model_id)
+            # the recorded leader's own velocity against its angle's derivative (arm joints)
+            lead_path = np.diff(ep.leader[1:, 0, :GRIPPER], axis=0) / (cfg.dt_ns * 1e-9)
+            lead_vel = ep.leader[1:-1, 1, :GRIPPER]
+            rec_corr = float(np.median([np.corrcoef(lead_vel[:, j], lead_path[:, j])[0, 1]
+                                        for j in range(lead_path.shape[1])]))
             idx = np.array(sorted(row0))
             g = grasp_figures(ep.leader[idx + 1], np.stack([row0[i] for i in idx]), args.grip_nm)
             rec = {"checkpoint": str(ck), "variant": cfg.variant, "episode": ep.name,
                    "rmse": res.rmse, "rmse_gripper": {f: res.rmse_joint[f][ep.joints[GRIPPER]]
                                                       for f in res.fields},
+                   "recorded_vel_path_corr": rec_corr,
                    "rmse_arm_pos": float(np.sqrt(np.mean([res.rmse_joint["pos"][j] ** 2
                                                           for j in ep.joints[:GRIPPER]]))),
                    **g}
@@ -132,6 +138,9 @@ def _open_loop(args: argparse.Namespace) -> int:
               f"{g['leader_pos_grasp']:>10.3f}/{g['pred_pos_grasp']:<9.3f} "
               f"{g['leader_tau_grasp']:>10.3f}/{g['pred_tau_grasp']:<9.3f}")
     print("(RMSE: arm pos rad over joints 1-4, gripper pos rad, gripper tau N*m; medians over the samples)")
+    corr = [r["recorded_vel_path_corr"] for r in rows_out]
+    print(f"recorded leader velocity vs its angle's derivative (arm joints, median correlation): "
+          f"{np.median(corr):.3f}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows_out, indent=1))
@@ -189,6 +198,14 @@ def trial_figures(pol: LoggedPolicy, trace: dict[str, list]) -> dict[str, float]
     fpos = np.asarray(trace.get("follower_pos", []), dtype=np.float64)
     rpos = np.asarray(trace.get("reference_pos", []), dtype=np.float64)
     out: dict[str, float] = {"chunks": len(pol.chunks)}
+    if len(chunks) and "vel" in pol.runner.fields and chunks.shape[1] > 1:
+        # do the predicted velocity rows agree with the predicted angles' own derivative (arm joints)?
+        path = np.diff(chunks[:, :, 0, :GRIPPER], axis=1) / (pol.cfg.dt_ns * 1e-9)
+        vel = chunks[:, :-1, 1, :GRIPPER]
+        ratio = vel.std(axis=(0, 1)) / np.maximum(path.std(axis=(0, 1)), 1e-9)
+        corr = [np.corrcoef(vel[..., j].ravel(), path[..., j].ravel())[0, 1] for j in range(path.shape[-1])]
+        out["vel_rows_to_path_std"] = float(np.median(ratio))
+        out["vel_rows_path_corr"] = float(np.median(corr))
     if len(chunks):
         out["pred_grip_min_rad"] = float(chunks[:, 0, 0, GRIPPER].min())
         out["pred_grip_tau_max_nm"] = float(chunks[:, 0, 2, GRIPPER].max()) if "tau" in pol.runner.fields \
@@ -340,6 +357,11 @@ def _print_closed(records: list[dict[str, Any]]) -> None:
         med = {k: float(np.nanmedian([r.get(k, math.nan) for r in rs]))
                for k in ("peak_grip_n", "pred_grip_min_rad", "follower_grip_min_rad", "arm_track_err_mrad",
                          "ee_object_min_mm")}
+        vr = [r["vel_rows_to_path_std"] for r in rs if "vel_rows_to_path_std" in r]
+        if vr:
+            print(f"  {label:<26} predicted velocity rows vs the predicted angles' derivative (arm joints, "
+                  f"median): std ratio {np.median(vr):.2f}, correlation "
+                  f"{np.median([r['vel_rows_path_corr'] for r in rs]):.2f}")
         print(f"  {label:<26} success {ok}/{len(rs)}, touched {touched}/{len(rs)}, peak grip "
               f"{med['peak_grip_n']:.2f} N, min predicted gripper {med['pred_grip_min_rad']:.3f} rad, "
               f"min follower gripper {med['follower_grip_min_rad']:.3f} rad, arm tracking "
