@@ -116,6 +116,44 @@ def test_position_only_chunk_gets_derived_velocity_and_no_torque():
     assert ex.pos_only
 
 
+def test_path_velocity_replaces_a_full_chunks_velocity_rows_and_keeps_its_torque():
+    """A model's velocity rows that disagree with its own angle rows (here a quarter of the path's speed, as
+    a tiny Bi-ACT's come out) reach the law as they are by default; with path_velocity the law gets the
+    angles' derivative instead, and the predicted torque stays."""
+
+    class Msg:
+        t0_ns, dt_ns, obs_t_ns, seq, model, fields = 0, 10 * MS, 0, 1, "m", ["pos", "vel", "tau"]
+        ref = ramp_chunk(0, slope=2.0).ref.astype(np.float32)
+        ref[:, 1, :] = 0.5  # the regressed velocity: a quarter of the path's 2 rad/s
+
+    for path_velocity, want_vel in ((False, 0.5), (True, 2.0)):
+        ex = ChunkExecutor(J, timeout_s=0.1, blend_s=0.0, path_velocity=path_velocity)
+        ex.submit(TimedChunk.from_message(Msg, path_velocity=ex.path_velocity))
+        assert ex.update(15 * MS) == Coverage.COVERED
+        np.testing.assert_allclose(ex.vel, want_vel, rtol=1e-5)
+        np.testing.assert_allclose(ex.tau, 0.5)
+        np.testing.assert_allclose(ex.pos, 0.03, rtol=1e-5)
+        assert not ex.pos_only
+    np.testing.assert_allclose(Msg.ref[:, 1, :], 0.5)  # the message's own array is never written
+
+
 def test_bad_parameters_are_refused():
     with pytest.raises(ValueError, match="timeout_s"):
         ChunkExecutor(J, timeout_s=0)
+
+
+def test_an_execution_without_path_velocity_keeps_its_dict_and_id():
+    """Executions written before path_velocity existed (checkpoints' config.json, the unimanual ledger's
+    trial keys) must read back and name the same; one with it on is another execution, and says so."""
+    from biact.experiments.unimanual.trials import chunk_config, execution_id
+    from policy_server.variants import ACT_EXECUTION, Execution
+
+    old = {"replan_s": 0.1, "threshold": 0.5, "blend_s": 0.05, "ensemble_m": 0.1}
+    assert ACT_EXECUTION.to_dict() == old
+    assert Execution.from_dict(old) == ACT_EXECUTION
+    on = Execution.from_dict({**old, "path_velocity": 1.0})
+    assert on.to_dict() == {**old, "path_velocity": 1.0}
+    assert execution_id(ACT_EXECUTION) == "m0.1_r0.1_7ad537"  # as the fast preset's ledgers wrote it
+    assert execution_id(on).startswith("m0.1_r0.1_pv_") and execution_id(on) != execution_id(ACT_EXECUTION)
+    assert chunk_config(on.to_dict()).path_velocity is True
+    assert chunk_config(old).path_velocity is False
