@@ -39,6 +39,7 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec(("export", "lerobot"), "policy_server.dataset.lerobot_export", "episode MCAP files -> a LeRobotDataset (v3.0: parquet + AV1/H.264 video)"),
     CommandSpec(("eval",), "biact.experiments.evaluate", "run a checkpoint autonomously in sim and score success by stage"),
     CommandSpec(("experiment", "unimanual"), "biact.experiments.unimanual.cli", "the paper's unimanual table: record 50 demos, train lstm/biact-noforce/biact, test on nine objects"),
+    CommandSpec(("experiment", "bimanual"), "biact.experiments.bimanual.cli", "the paper's bimanual table on ALPHA-alpha: 5 demos per task, train biact/act-unilateral, 10 trials per seed"),
     CommandSpec(("experiment", "window"), "biact.experiments.window", "force-window map: success per gripper width error, position-only vs bilateral"),
     CommandSpec(("up",), "deploy.launcher", "start a host's services (or the loopback sim deployment) as child processes"),
     CommandSpec(("deploy", "units"), "deploy.units", "write systemd units for one host of a deployment file"),
@@ -61,5 +62,5 @@ GROUP_HELP = {
     "deploy": "deployment files: systemd units",
     "export": "episode MCAP files into other tools' formats: LeRobot",
     "bench": "benchmarks that print figures (never tests)",
-    "experiment": "the paper's experiments in sim (the unimanual table, the force-window map)",
+    "experiment": "the paper's experiments in sim (the unimanual and bimanual tables, the force-window map)",
 }

@@ -91,8 +91,15 @@ def write_deployment(
     operator: str,
     camera_fps: int,
     camera_size: tuple[int, int],
+    robot: str = "omx",
+    rig: str = RIG,
+    task: str = "pick_place",
+    arms: tuple[str, ...] = (ARM,),
+    camera_names: tuple[str, ...] = ("overhead", "gripper"),
 ) -> Path:
-    """A one-host loopback deployment like deploy/sim.toml, with the demo's settings."""
+    """A one-host loopback deployment like deploy/sim.toml, with the demo's settings. The defaults are the
+    demo's OpenMANIPULATOR-X rig; `biact experiment bimanual` writes ALPHA-alpha's (robot "alpha", arms left
+    and right, its task and four cameras)."""
     h, w = camera_size
     roles = (
         ["router", "arm", "camera"]
@@ -102,15 +109,16 @@ def write_deployment(
     cameras = "".join(
         f"""
 [cameras.{name}]
-rig = "{RIG}"
+rig = "{rig}"
 host = "local"
 device = "sim"
 width = {w}
 height = {h}
 fps = {camera_fps}
 """
-        for name in ("overhead", "gripper")
+        for name in camera_names
     )
+    arm_tables = "".join(f"[rigs.{rig}.arms.{a}]\n" for a in arms)
     path.write_text(
         f"""# Written by `biact demo`: the loopback sim deployment for one phase of the demo.
 [deployment]
@@ -126,25 +134,24 @@ multicast_scouting = false
 [zenoh.routers]
 local = "tcp/127.0.0.1:{port}"
 
-[rigs.{RIG}]
+[rigs.{rig}]
 host = "local"
-robot = "omx"
+robot = "{robot}"
 backend = "sim"
-task = "pick_place"
+task = "{task}"
 pace = "{pace}"
 operator = "{operator}"
 world_rate_hz = {camera_fps}
-[rigs.{RIG}.chunks]
+[rigs.{rig}.chunks]
 timeout_s = 0.3
 blend_s = 0.05
 ensemble_m = {ENSEMBLE_M}
-[rigs.{RIG}.arms.{ARM}]
-{cameras}
+{arm_tables}{cameras}
 [policy]
 host = "local"
 checkpoint = "{checkpoint or ""}"
 device = "cpu"
-rigs = ["{RIG}"]
+rigs = ["{rig}"]
 
 [recorder]
 host = "local"
@@ -209,17 +216,18 @@ class RigClient:
     """The demo's own Zenoh peer: sends episode events like the operator console and listens to the marks
     and the sim clock."""
 
-    def __init__(self, endpoint: str) -> None:
+    def __init__(self, endpoint: str, rig: str = RIG, task: str = "pick_place") -> None:
+        self.rig, self.task = rig, task
         self.session = open_session(TransportConfig(connect=[endpoint]))
-        self.events = TypedPublisher(self.session, keys.episode(RIG))
-        self.commands = TypedPublisher(self.session, keys.cmd(RIG))
+        self.events = TypedPublisher(self.session, keys.episode(rig))
+        self.commands = TypedPublisher(self.session, keys.cmd(rig))
         self._marks: list[EpisodeEvent] = []
         self._lock = threading.Lock()
         self.marks_sub = TypedSubscriber(
-            self.session, keys.episode(RIG), EpisodeEvent, on_message=self._on_mark
+            self.session, keys.episode(rig), EpisodeEvent, on_message=self._on_mark
         )
         self._sim_t_ns = 0
-        self.clock = TypedSubscriber(self.session, keys.clock(RIG), Clock, on_message=self._on_clock)
+        self.clock = TypedSubscriber(self.session, keys.clock(rig), Clock, on_message=self._on_clock)
 
     def _on_clock(self, msg: Clock, key: str) -> None:
         self._sim_t_ns = msg.t_ns
@@ -237,7 +245,7 @@ class RigClient:
         missing = services
         while time.monotonic() < deadline:
             deployment.check()
-            missing = [s for s in services if not alive_now(self.session, keys.alive(RIG, s))]
+            missing = [s for s in services if not alive_now(self.session, keys.alive(self.rig, s))]
             if not missing:
                 return
             time.sleep(0.5)
@@ -279,10 +287,10 @@ class RigClient:
         autonomous = mode == "autonomous"
         self.events.put(
             EpisodeEvent(
-                rig=RIG,
+                rig=self.rig,
                 event="start",
                 episode=episode,
-                task="pick_place",
+                task=self.task,
                 meta={"seed": seed, "object": obj, "mode": "hold" if autonomous else mode},
             )
         )
@@ -293,7 +301,7 @@ class RigClient:
                 if time.monotonic() - t_wall > 60:
                     raise BiactError(f"episode {episode}: sim time stands still; see {deployment.log_path}")
                 time.sleep(0.01)
-            self.commands.put(Command(rig=RIG, mode="autonomous", reason=f"demo episode {episode}"))
+            self.commands.put(Command(rig=self.rig, mode="autonomous", reason=f"demo episode {episode}"))
         t_start = None
         while True:
             deployment.check()
@@ -310,7 +318,7 @@ class RigClient:
                 raise BiactError(f"episode {episode}: sim time did not advance; see {deployment.log_path}")
             time.sleep(0.05)
         time.sleep(0.3)  # let the object settle in the place area before scoring
-        self.events.put(EpisodeEvent(rig=RIG, event="stop", episode=episode, task="pick_place", meta={}))
+        self.events.put(EpisodeEvent(rig=self.rig, event="stop", episode=episode, task=self.task, meta={}))
         deadline = time.monotonic() + 15
         final = None
         while final is None and time.monotonic() < deadline:

@@ -175,7 +175,10 @@ class SimSession:
         self.driver.submit_command(cmd)
 
     def _has_mark(self, name: str, *keys: str) -> bool:
-        return any(m.episode == name and any(m.meta.get(k) for k in keys) for m in self._marks)
+        """A mark of episode `name` that carries one of `keys` ({failed: 1}, {final: 1} ...) or names it as
+        the stage that latched ({stage: "place", tick}: how the sim backend marks a stage)."""
+        return any(m.episode == name and any(m.meta.get(k) or m.meta.get("stage") == k for k in keys)
+                   for m in self._marks)
 
     def _start(self, name: str, meta: dict[str, Any]) -> None:
         """Submit the start event and tick until the backend has applied it (on the next block boundary)."""
@@ -236,8 +239,9 @@ class SimSession:
     def autonomous_episode(self, name: str, seed: int, *, gate: Gate, object_name: str | None = None,
                            max_s: float = 15.0, settle_s: float = AUTONOMOUS_SETTLE_S, tail_s: float = TAIL_S,
                            on_tick: Callable[[], None] | None = None) -> EpisodeRun:
-        """Reset to the home pose, hold settle_s, then autonomous behind `gate` until the place stage or a
-        failure latches (plus tail_s) or max_s after the switch. on_tick runs after every tick."""
+        """Reset to the home pose, hold settle_s, then autonomous behind `gate` until the task's last stage
+        (pick_place: place; open_cap: open ...) or a failure latches (plus tail_s) or max_s after the switch.
+        on_tick runs after every tick."""
         t0 = time.perf_counter()
         meta = {"seed": seed, "mode": "hold"} | ({"object": object_name} if object_name else {})
         self._start(name, meta)
@@ -251,11 +255,12 @@ class SimSession:
         self._command("autonomous", f"episode {name}")
         run.switch_tick = self.driver.tick
         end_at: list[int] = []
+        last = tuple(getattr(self.task, "stage_names", None) or ("place",))[-1]  # the task's final stage
 
         def until() -> bool:
             if on_tick is not None:
                 on_tick()
-            if not end_at and self._has_mark(name, "place", "failed"):
+            if not end_at and self._has_mark(name, last, "failed"):
                 end_at.append(self.driver.tick + int(round(tail_s / TICK_S)))
             return bool(end_at and self.driver.tick >= end_at[0])
 

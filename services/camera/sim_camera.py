@@ -43,7 +43,8 @@ ModelBuilder = Callable[
 def scene_builder(spec: SimCameraSpec) -> ModelBuilder:
     """A builder that makes the same compiled world as the sim arm driver: scene callable, task, SimWorld.
 
-    The task gets the first pair of the scene (as the arm driver does) unless task_args names one."""
+    The task gets the first pair of the scene (as the arm driver does) unless task_args names one; a bimanual
+    (ALPHA-alpha) task gets all of them."""
 
     def build(object_name: str | None) -> tuple[Any, str]:
         from sim.world import SimWorld
@@ -52,10 +53,14 @@ def scene_builder(spec: SimCameraSpec) -> ModelBuilder:
         scene_args = _tuples(spec.scene_args)
         scene = getattr(importlib.import_module(module), func)(**scene_args)
         if spec.task:
-            from sim.tasks import make_task
+            from sim.tasks import TASKS, make_task
 
             kw = dict(spec.task_args)
-            kw.setdefault("pair", tuple(scene_args.get("pairs", ("arm",)))[0])
+            pairs = tuple(scene_args.get("pairs", ("arm",)))
+            if spec.task in TASKS and TASKS[spec.task][2] == "alpha":
+                kw.setdefault("pairs", pairs)  # a bimanual task works with both pairs (sim.operators.setup)
+            else:
+                kw.setdefault("pair", pairs[0])
             if object_name:
                 kw["object_name"] = object_name
             make_task(spec.task, **kw).build(scene)

@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import time
 from pathlib import Path
 from typing import Any
 
+from biact.experiments.runlog import RunLog, Timings, read_json
 from common.errors import BiactError, ConfigError
 
 STAGES = ("record", "train", "select", "test", "report")
@@ -50,21 +50,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="processes for training and for trials (default: the preset's; fast: 2)")
 
 
-class _Log:
-    """Prints and appends to DIR/experiment.log (with a time stamp): the run a person can follow."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        path.parent.mkdir(parents=True, exist_ok=True)
-
-    def __call__(self, text: str) -> None:
-        print(text, flush=True)
-        self.quiet(text)
-
-    def quiet(self, text: str) -> None:
-        """To the log file only (one line per trial: the terminal has the progress bar)."""
-        with open(self.path, "a") as f:
-            f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')}  {text}\n")
+class _Log(RunLog):
+    """The run's log (biact.experiments.runlog.RunLog) plus one line per unimanual trial."""
 
     def trial(self, r: dict[str, Any]) -> None:
         stages = " ".join(f"{k}:{'ok' if r['stages'].get(k) else '--'}" for k in ("pick", "move", "place"))
@@ -293,28 +280,5 @@ def _objects(preset: Any, extra: list[str]) -> list[str]:
     return base + [o for o in extra if o not in base]
 
 
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
-
-
-class _Timings:
-    """Wall seconds per stage, summed over every run of the experiment (it may be run in parts)."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.data = _read_json(path)
-
-    def add(self, stage: str, seconds: float) -> None:
-        from biact.experiments.unimanual.protocol import write_json
-
-        self.data[stage] = self.data.get(stage, 0.0) + seconds
-        write_json(self.path, self.data)
-
-    def get(self, stage: str) -> float:
-        return float(self.data.get(stage, 0.0))
-
-    def all(self) -> dict[str, float]:
-        return {**self.data, "total": sum(self.data.values())}
+_read_json = read_json
+_Timings = Timings

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from biact.demo import RIG, LiveDeployment, RigClient, _free_port, _mcap_paths, write_deployment
+from biact.demo import LiveDeployment, RigClient, _free_port, _mcap_paths, write_deployment
 from biact.experiments.unimanual.presets import DEMO_OBJECTS, Preset
 from biact.experiments.unimanual.protocol import Ledger
 from common.errors import BiactError
@@ -51,7 +51,7 @@ class _Console(RigClient):
             time.sleep(0.02)
 
     def send(self, event: str, episode: str, meta: dict[str, Any] | None = None) -> None:
-        self.events.put(EpisodeEvent(rig=RIG, event=event, episode=episode, task="pick_place",
+        self.events.put(EpisodeEvent(rig=self.rig, event=event, episode=episode, task=self.task,
                                      meta=meta or {}))
 
     def final(self, dep: LiveDeployment, episode: str, timeout_s: float = 15.0) -> dict[str, Any]:
@@ -136,19 +136,29 @@ def record_demos(out: Path, preset: Preset, *, say: Any = print) -> list[dict[st
 
 def _record_one(client: _Console, dep: LiveDeployment, rec_dir: Path, obj: str, seed: int,
                 preset: Preset) -> dict[str, Any]:
-    name = f"{obj}_seed{seed:04d}"
+    rec = record_episode(client, dep, rec_dir, f"{obj}_seed{seed:04d}",
+                         {"seed": seed, "object": obj, "mode": "teleop", "source": "unimanual"},
+                         max_s=preset.demo_max_s, last_stage="place", stage_names=("pick", "move", "place"))
+    return {"object": obj, "seed": seed, **rec}
+
+
+def record_episode(client: _Console, dep: LiveDeployment, rec_dir: Path, name: str, meta: dict[str, Any], *,
+                   max_s: float, last_stage: str, stage_names: tuple[str, ...]) -> dict[str, Any]:
+    """One scripted demonstration through the live services: start `name` with `meta`, wait for the
+    operator to finish (plus TAIL_S) or a failure, then stop it when `last_stage` latched and nothing failed
+    (the recorder finishes the file) or discard it (the recorder deletes it). Returns its ledger record
+    (episode, kept, file, sim_s, wall_s, failure, stages)."""
     for stale in rec_dir.glob(f"{name}*.mcap*"):  # in flight when an earlier run stopped
         stale.unlink()
     t_wall = time.monotonic()
     t_start = client.sim_time_s()
-    client.send("start", name, {"seed": seed, "object": obj, "mode": "teleop", "source": "unimanual"})
-    end = client.wait_mark(dep, name, ("operator_done", "failed"), t_start + preset.demo_max_s,
-                           wall_s=60.0 * preset.demo_max_s)
+    client.send("start", name, meta)
+    end = client.wait_mark(dep, name, ("operator_done", "failed"), t_start + max_s, wall_s=60.0 * max_s)
     if end == "operator_done":
         t_done = client.sim_time_s()
         client.wait_mark(dep, name, ("failed",), t_done + TAIL_S, wall_s=60.0)
     failed = client._find_mark(name, "failed")
-    placed = client._find_mark(name, "place") is not None and failed is None
+    placed = client._find_mark(name, last_stage) is not None and failed is None
     client.send("stop" if placed else "discard", name)
     final = client.final(dep, name)
     path = ""
@@ -163,7 +173,8 @@ def _record_one(client: _Console, dep: LiveDeployment, rec_dir: Path, obj: str, 
     if path and not kept:
         Path(path).unlink(missing_ok=True)
         path = ""
-    return {"object": obj, "seed": seed, "episode": name, "kept": kept, "file": path,
+    return {"episode": name, "kept": kept, "file": path,
             "sim_s": int(final.get("ticks", 0)) / 1000.0, "wall_s": time.monotonic() - t_wall,
             "failure": "" if failed is None else str(failed.meta.get("reason", "failed")),
-            "stages": {k: int(final.get(k, 0)) for k in ("pick", "move", "place")}}
+            "stages": {k: int(final.get(k, 0)) for k in stage_names},
+            "physics": {k[len("physics."):]: v for k, v in final.items() if k.startswith("physics.")}}

@@ -13,17 +13,29 @@ import json
 import logging
 import os
 import time
+from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
-from biact.experiments.unimanual.presets import Preset
 from biact.experiments.unimanual.protocol import write_json
 
 log = logging.getLogger("biact.unimanual")
 
 DONE = "DONE.json"
+
+
+class TrainingPlan(Protocol):
+    """What training reads of a preset (biact.experiments.unimanual.presets.Preset, and the bimanual
+    experiment's biact.experiments.bimanual.presets.BimanualPreset)."""
+
+    model_preset: str
+    image_size: tuple[int, int]
+    steps: dict[str, int]
+    train_seeds: int
+    overrides: dict[str, dict[str, object]]
+    device: str
 
 
 @dataclass(frozen=True)
@@ -47,10 +59,13 @@ def checkpoint_dir(out: Path, variant: str, seed: int) -> Path:
     return out / "checkpoints" / variant / f"seed{seed}"
 
 
-def jobs(out: Path, preset: Preset, variants: tuple[str, ...]) -> list[TrainJob]:
+def jobs(out: Path, preset: TrainingPlan, variants: tuple[str, ...],
+         seeds: Sequence[int] | None = None) -> list[TrainJob]:
+    """Every (variant, training seed) run on out/demos; `seeds` (default 0..train_seeds-1) picks some."""
+    chosen = range(preset.train_seeds) if seeds is None else seeds
     return [TrainJob(v, s, checkpoint_dir(out, v, s), out / "demos", preset.model_preset, preset.steps[v],
                      preset.image_size, dict(preset.overrides.get(v, {})), preset.device)
-            for s in range(preset.train_seeds) for v in variants]
+            for s in chosen for v in variants]
 
 
 def is_done(job: TrainJob) -> bool:
@@ -85,13 +100,13 @@ def _run_job(job: TrainJob) -> dict[str, Any]:
     return info
 
 
-def train_all(out: Path, preset: Preset, variants: tuple[str, ...], *, workers: int,
-              say: Any = print) -> list[TrainJob]:
-    """Run every missing training job; returns all jobs (finished)."""
+def train_all(out: Path, preset: TrainingPlan, variants: tuple[str, ...], *, workers: int,
+              say: Any = print, seeds: Sequence[int] | None = None, desc: str = "train") -> list[TrainJob]:
+    """Run every missing training job (of `seeds`, default all); returns all those jobs (finished)."""
     from tqdm import tqdm
 
-    todo = [j for j in jobs(out, preset, variants) if not is_done(j)]
-    every = jobs(out, preset, variants)
+    every = jobs(out, preset, variants, seeds)
+    todo = [j for j in every if not is_done(j)]
     if not todo:
         say(f"training: {len(every)} checkpoints present, nothing to do")
         return every
@@ -99,7 +114,7 @@ def train_all(out: Path, preset: Preset, variants: tuple[str, ...], *, workers: 
     total = sum(j.steps for j in todo)
     say(f"training: {len(todo)} runs ({', '.join(j.label for j in todo)}) on {workers} worker(s); "
         f"per-run logs and loss curves in {out / 'checkpoints'}")
-    bar = tqdm(total=total, unit="step", desc="train", dynamic_ncols=True)
+    bar = tqdm(total=total, unit="step", desc=desc, dynamic_ncols=True)
     t0 = time.monotonic()
     env_threads = os.environ.get("OMP_NUM_THREADS")
     os.environ["OMP_NUM_THREADS"] = "1"  # workers inherit it: no OpenMP threads spinning against each other
@@ -153,7 +168,7 @@ def _in_workers(todo: list[TrainJob], workers: int, bar: Any, ctx: Any, say: Any
                 progress[j.label] = j.steps
 
 
-def _warm_cache(data: Path, preset: Preset) -> None:
+def _warm_cache(data: Path, preset: TrainingPlan) -> None:
     """Decode the demonstrations once into the episode cache before the workers start, so they do not both
     decode every JPEG at the same time."""
     from policy_server.dataset import load_episodes

@@ -120,15 +120,22 @@ def _save_trace(folder: Path, g: TrialGroup, seed: int, trace: dict[str, list]) 
     return str(path)
 
 
-def _run_in_worker(g: TrialGroup, q: Any) -> int:
+GroupRunner = Callable[[Any, Callable[[dict[str, Any]], None]], int]  # (group, report) -> trials run
+
+
+def _run_in_worker(g: Any, q: Any, run: GroupRunner) -> int:
     _worker_init()
-    return run_group(g, q.put)
+    return run(g, q.put)
 
 
-def run_trials(groups: Sequence[TrialGroup], ledger: Ledger, *, workers: int, desc: str,
-               on_record: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+def run_trials(groups: Sequence[Any], ledger: Ledger, *, workers: int, desc: str,
+               on_record: Callable[[dict[str, Any]], None] | None = None,
+               run: GroupRunner = run_group) -> list[dict[str, Any]]:
     """Every trial of `groups` not yet in `ledger`, on `workers` processes (1: in this process). Returns the
-    ledger's records of these groups afterwards (old and new)."""
+    ledger's records of these groups afterwards (old and new). `run` runs one group's trials (a module-level
+    function, so a spawned worker can import it): the unimanual pick-and-place's by default, the bimanual
+    experiment's (biact.experiments.bimanual.trials.run_group) for its groups. A group is a dataclass with
+    stage, variant, train_seed, object, seeds and execution_id, whatever else it carries."""
     from tqdm import tqdm
 
     done = {trial_key(r) for r in ledger.read()}
@@ -136,7 +143,7 @@ def run_trials(groups: Sequence[TrialGroup], ledger: Ledger, *, workers: int, de
     for g in groups:
         seeds = [s for s in g.seeds if _key(g, s) not in done]
         if seeds:
-            todo.append(TrialGroup(**{**asdict(g), "seeds": seeds}))
+            todo.append(type(g)(**{**asdict(g), "seeds": seeds}))
     n = sum(len(g.seeds) for g in todo)
     total = sum(len(g.seeds) for g in groups)
     bar = tqdm(total=total, initial=total - n, unit="trial", desc=desc, dynamic_ncols=True)
@@ -155,7 +162,7 @@ def run_trials(groups: Sequence[TrialGroup], ledger: Ledger, *, workers: int, de
         if todo and workers <= 1:
             _worker_init()
             for g in todo:
-                run_group(g, accept)
+                run(g, accept)
         elif todo:
             import multiprocessing as mp
 
@@ -166,7 +173,7 @@ def run_trials(groups: Sequence[TrialGroup], ledger: Ledger, *, workers: int, de
                 with ctx.Manager() as manager, \
                         ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
                     q = manager.Queue()
-                    futures: list[Future] = [pool.submit(_run_in_worker, g, q) for g in todo]
+                    futures: list[Future] = [pool.submit(_run_in_worker, g, q, run) for g in todo]
                     while True:
                         try:
                             accept(q.get(timeout=0.5))
@@ -193,5 +200,5 @@ def run_trials(groups: Sequence[TrialGroup], ledger: Ledger, *, workers: int, de
     return [r for r in ledger.read() if trial_key(r) in wanted]
 
 
-def _key(g: TrialGroup, seed: int) -> tuple:
+def _key(g: Any, seed: int) -> tuple:
     return (g.stage, g.variant, int(g.train_seed), g.object, int(seed), g.execution_id)
