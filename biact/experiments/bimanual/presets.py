@@ -17,7 +17,10 @@ selection stage (the unimanual one chose between two ensembling weights on valid
 demonstrations per task there is no budget for validation seeds on this machine, so the prior default runs).
 
 - `fast`: this 2-core CPU machine: the tiny model at 64x112 from cameras rendered at 128x224 (an exact 2x),
-  25 Hz cameras (four of them), 2000 steps per run, 2 training seeds.
+  25 Hz cameras (four of them), 1000 steps per run, 2 training seeds. Why 1000 where the unimanual fast
+  preset has 2000: four cameras cost the backbone twice what two do, and a unimanual seed's two runs already
+  took about an hour side by side here; with five demonstrations (four trained on) 1000 steps of 8 samples
+  still go over every DABI sequence many times.
 - `paper`: a GPU machine: ACT's defaults at the paper's 360x640, 50 Hz cameras, 3 training seeds.
 - `smoke`: the CI check that the whole pipeline runs (one demonstration, a few steps, two trials of 2 s);
   its numbers mean nothing.
@@ -65,7 +68,7 @@ PRESETS: dict[str, BimanualPreset] = {
     p.name: p
     for p in (
         BimanualPreset("fast", "tiny", (64, 112), (128, 224), 25,
-                       steps={"biact": 2000, "act-unilateral": 2000}),
+                       steps={"biact": 1000, "act-unilateral": 1000}),
         BimanualPreset("paper", "paper", (360, 640), (360, 640), 50,
                        steps={"biact": 40000, "act-unilateral": 40000}, train_seeds=3,
                        device="auto", workers=4, train_workers=1),
