@@ -129,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
                 timed("test", test, out, task, seed, preset, variants, workers, say)
             if "report" in stages and _has_trials(out):
                 timed("report", report, out, preset, tasks, variants, say, timings, quiet=True)
-    if "report" in stages:
+    if "report" in stages and _has_trials(out):
         timed("report", report, out, preset, tasks, variants, say, timings)
     total = timings.all()
     say("wall time over all runs: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in total.items()))

@@ -31,6 +31,30 @@ CAMERAS = ("overhead", "side", "left_gripper", "right_gripper")  # sim.robots.al
 MAX_ATTEMPTS = 3  # seeds per kept demonstration before the scripted operator counts as broken
 
 
+def _wait_frames(client: _Console, dep: LiveDeployment, cameras: tuple[str, ...],
+                 timeout_s: float = 120.0) -> None:
+    """Until every camera service has published a frame: the liveliness token says one camera process is
+    up, and the four start side by side, so the first take would otherwise begin with some of them dark."""
+    from common import keys
+    from common.messages import CameraFrame
+    from common.transport import TypedSubscriber
+
+    seen: set[str] = set()
+    subs = [TypedSubscriber(client.session, keys.camera(client.rig, c), CameraFrame,
+                            on_message=lambda m, k: seen.add(m.camera)) for c in cameras]
+    try:
+        deadline = time.monotonic() + timeout_s
+        while set(cameras) - seen:
+            dep.check()
+            if time.monotonic() > deadline:
+                raise BiactError(f"cameras {sorted(set(cameras) - seen)} sent no frame in {timeout_s:.0f} s; "
+                                 f"see {dep.log_path}")
+            time.sleep(0.1)
+    finally:
+        for s in subs:
+            s.undeclare()
+
+
 def task_dir(out: Path, task: str) -> Path:
     return out / task
 
@@ -52,9 +76,9 @@ def record_demos(out: Path, task: str, preset: BimanualPreset, *, say: Any = pri
     if need <= 0:
         say(f"{task}: {len(kept)} demonstrations recorded, nothing to do")
         return kept
-    stage_names = tuple(make_task(task, pairs=ARMS).stage_names)
-    if TASKS[task][2] != "alpha":
+    if TASKS.get(task, ("", "", ""))[2] != "alpha":
         raise BiactError(f"{task}: not an ALPHA-alpha task")
+    stage_names = tuple(make_task(task, pairs=ARMS).stage_names)
     tried = {int(r["seed"]) for r in ledger.read()}
     rec_dir = folder / "demos"
     rec_dir.mkdir(parents=True, exist_ok=True)
@@ -75,6 +99,7 @@ def record_demos(out: Path, task: str, preset: BimanualPreset, *, say: Any = pri
         client = _Console(f"tcp/127.0.0.1:{port}", rig=RIG, task=task)
         try:
             client.wait_alive(["arm_driver", "camera", "recorder"], dep)
+            _wait_frames(client, dep, CAMERAS)
             seed = 0
             while need > 0:
                 if seed >= MAX_ATTEMPTS * preset.demos_per_task:
