@@ -15,6 +15,7 @@ from biact.experiments.bimanual import cli
 from biact.experiments.bimanual.record import CAMERAS
 from biact.experiments.bimanual.report import STAGE_KEYS, stage_flags
 from biact.experiments.unimanual.protocol import Ledger
+from biact.experiments.unimanual.report import PAPER_TEX
 from common.errors import ConfigError
 from policy_server.dataset import load_signals
 from sim.tasks.put_cup_ball import PutCupBallTask
@@ -77,11 +78,12 @@ def test_smoke_bimanual_experiment_runs_end_to_end_and_resumes(tmp_path, capsys,
         for k in STAGE_KEYS:
             assert (c[k]["k"], c[k]["n"]) == (sum(f[k] for f in mine), 2), (c["variant"], k)
         assert c["s1"]["k"] >= c["s2"]["k"] >= c["s3"]["k"] >= c["total"]["k"]  # stages latch in order
-        assert c["paper"] == ({"s1": 100.0, "s2": 100.0, "s3": 100.0, "total": 100.0}
-                              if c["variant"] == "biact" else None)
+        if PAPER_TEX.is_file():  # the paper's Put-Cup-Ball row, beside Bi-ACT's only
+            assert c["paper"] == ({"s1": 100.0, "s2": 100.0, "s3": 100.0, "total": 100.0}
+                                  if c["variant"] == "biact" else None)
     md = (out / "results.md").read_text()
-    assert "Bi-ACT (w/ force, bilateral)" in md and "ACT (position, unilateral)" in md
-    assert "100/100/100/100" in md and "Wilson" in md
+    assert "Bi-ACT (w/ force, bilateral)" in md and "ACT (position, unilateral)" in md and "Wilson" in md
+    assert "100/100/100/100" in md or not PAPER_TEX.is_file()
     assert (out / "results.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     log = (out / "experiment.log").read_text()
     assert f"== {TASK}, training seed 0" in log

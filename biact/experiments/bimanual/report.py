@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from biact.experiments.bimanual.trials import cap_figures, egg_figures, peak_forces
-from biact.experiments.unimanual.report import PAPER_TEX, _cause, _rate, mcnemar
+from biact.experiments.unimanual.report import PAPER_TEX, _rate, mcnemar
 
 STAGE_KEYS = ("s1", "s2", "s3", "total")
 STAGE_LABELS = {"put_cup_ball": ("Pick #1", "Place cup, move ball #2", "Ball on cup #3"),
@@ -75,6 +75,19 @@ def _max(values: Sequence[float | None]) -> float | None:
     return max(v) if v else None
 
 
+def cause(failure: str) -> str:
+    """A failure reason without its figures: "egg_left: broken: 41.2 N > 30 N" -> "egg_left: broken",
+    "timeout after 12 s" -> "timeout after"."""
+    kept = []
+    for part in (failure or "unknown").split(":"):
+        if re.search(r"\d", part):
+            if not kept:
+                kept.append(re.sub(r"\s*[\d.]+\s*(s|N|mm|%|rad)?\b", "", part))
+            break
+        kept.append(part)
+    return ":".join(kept).strip() or "unknown"
+
+
 def stage_flags(trial: dict[str, Any], task_stages: Sequence[str]) -> dict[str, bool]:
     """#1, #2, #3 and Total of one trial (its task's stage names in order)."""
     st = trial["stages"]
@@ -107,7 +120,7 @@ def cell_stats(trials: Sequence[dict[str, Any]], task: str, task_stages: Sequenc
                       "median_peak_torque_nm": _median([c["peak_torque_nm"] for c in caps]),
                       "median_angle_rad": _median([c["angle_rad"] for c in caps]),
                       "max_angle_rad": _max([c["angle_rad"] for c in caps])}
-    out["failures"] = dict(Counter(_cause(t["failure"]) for t in trials if not t["success"]))
+    out["failures"] = dict(Counter(cause(t["failure"]) for t in trials if not t["success"]))
     out["train_seeds"] = sorted({int(t["train_seed"]) for t in trials})
     out["law"] = dict(Counter(t.get("law", "") for t in trials))
     return out
