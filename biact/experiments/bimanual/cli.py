@@ -222,6 +222,9 @@ def report(out: Path, preset: Any, tasks: list[str], variants: tuple[str, ...], 
               "demonstrations (positions only in and out) and executed under position control. Forces: "
               "peak finger force per trial (the egg's break limit is 30 N); the cap opens at pi rad.")
     md = rep.markdown(summary, variants, header)
+    if start:  # the randomized start states the trials really had (each object within +-2 cm, any yaw)
+        md += "\nStart states seen (m, rad): " + ", ".join(
+            f"{k} {lo:+.3f}..{hi:+.3f}" for k, (lo, hi) in start.items()) + "\n"
     (out / "results.md").write_text(md)
     rep.plot(summary, variants, tasks, out / "results.png",
              f"ALPHA-alpha bimanual tasks, --preset {preset.name}: success by stage (95 % Wilson), paper as "
