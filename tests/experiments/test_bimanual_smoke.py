@@ -84,6 +84,7 @@ def test_smoke_bimanual_experiment_runs_end_to_end_and_resumes(tmp_path, capsys,
     md = (out / "results.md").read_text()
     assert "Bi-ACT (w/ force, bilateral)" in md and "ACT (position, unilateral)" in md and "Wilson" in md
     assert "100/100/100/100" in md or not PAPER_TEX.is_file()
+    assert "Start states seen" in md and "put_cup_ball.cup_x" in md and body["start_state_seen"]
     assert (out / "results.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     log = (out / "experiment.log").read_text()
     assert f"== {TASK}, training seed 0" in log
