@@ -209,12 +209,14 @@ def report(out: Path, preset: Any, tasks: list[str], variants: tuple[str, ...], 
     start = {k: [min(v), max(v)] for k, v in sorted(spread.items())}
     demos = {task: len(_kept(out, task)) for task in tasks}
     h, w = preset.camera_size
+    pooled = sorted({int(t["train_seed"]) for t in trials})
     header = (f"# Bimanual ALPHA-alpha, `--preset {preset.name}` ({len(trials)} of {expected} test "
               f"trials)\n\nSuccess in % with 95 % Wilson intervals and (successes/trials), "
-              f"{preset.train_seeds} training seed(s) x {preset.trials} trials per cell on fresh start "
-              f"states (test seeds {preset.test_seed0}+, the same for both models). Trained per task on "
-              + ", ".join(f"{demos[t]}" for t in tasks)
-              + " demonstrations (DABI: 10 phases each) recorded through the live services with "
+              f"{preset.trials} trials per cell and training seed on fresh start states (test seeds "
+              f"{preset.test_seed0}+, the same for both models); training seeds pooled: "
+              f"{', '.join(map(str, pooled))} of {preset.train_seeds}. Demonstrations per task: "
+              + ", ".join(f"{t} {demos[t]}" for t in tasks)
+              + " (DABI: 10 phases each), recorded through the live services with "
               f"{len(CAMERAS)} cameras at {w}x{h}, {preset.camera_fps} Hz. 'paper' is the paper's "
               "ALPHA-alpha/Bi-ACT row (5 trials; it has no position-only row). "
               f"Both models run ACT's temporal ensembling (m = {preset.execution.ensemble_m:g}, a chunk per "

@@ -221,7 +221,7 @@ def plot(summary: dict[str, Any], variants: Sequence[str], tasks: Sequence[str],
     import matplotlib.pyplot as plt
 
     shown = [t for t in tasks if any(c["task"] == t for c in summary["cells"])]
-    fig, axes = plt.subplots(1, max(1, len(shown)), figsize=(4.2 * max(1, len(shown)), 3.6), dpi=110,
+    fig, axes = plt.subplots(1, max(1, len(shown)), figsize=(max(7.5, 4.2 * len(shown)), 3.8), dpi=110,
                              squeeze=False)
     colors = {"act-unilateral": "#e8a34c", "biact": "#4c9be8"}
     w = 0.8 / max(1, len(variants))
