@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
                       desc=f"train {task} s{seed}")
             if "test" in stages:
                 timed("test", test, out, task, seed, preset, variants, workers, say)
-            if "report" in stages and _has_trials(out):
+            if "report" in stages and "test" in stages and _has_trials(out):  # the table grows as it goes
                 timed("report", report, out, preset, tasks, variants, say, timings, quiet=True)
     if "report" in stages and _has_trials(out):
         timed("report", report, out, preset, tasks, variants, say, timings)
