@@ -22,7 +22,7 @@ from typing import Any
 from biact.demo import LiveDeployment, _free_port, write_deployment
 from biact.experiments.bimanual.presets import BimanualPreset
 from biact.experiments.unimanual.protocol import Ledger
-from biact.experiments.unimanual.record import _Console, record_episode
+from biact.experiments.unimanual.record import _Console, record_episode, report_take
 from common.errors import BiactError
 
 RIG = "alpha"
@@ -119,12 +119,7 @@ def record_demos(out: Path, task: str, preset: BimanualPreset, *, say: Any = pri
                     need -= 1
                     kept.append(rec)
                     bar.update(1)
-                why = f", {rec['failure']}" if rec["failure"] else ""
-                line = (f"  {rec['episode']}: {'kept' if rec['kept'] else 'discarded'} "
-                        f"({rec['sim_s']:.1f} s sim in {rec['wall_s']:.1f} s{why})")
-                bar.write(line)
-                if hasattr(say, "quiet"):
-                    say.quiet(line)
+                report_take(rec, bar, say)
                 seed += 1
             time.sleep(1.0)  # the recorder lingers after the last stop for the final mark
         finally:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -119,12 +120,7 @@ def record_demos(out: Path, preset: Preset, *, say: Any = print) -> list[dict[st
                         need[obj] -= 1
                         kept[obj].append(rec)
                         bar.update(1)
-                    why = f", {rec['failure']}" if rec["failure"] else ""
-                    line = (f"  {rec['episode']}: {'kept' if rec['kept'] else 'discarded'} "
-                            f"({rec['sim_s']:.1f} s sim in {rec['wall_s']:.1f} s{why})")
-                    bar.write(line)
-                    if hasattr(say, "quiet"):
-                        say.quiet(line)
+                    report_take(rec, bar, say)
                     seed += 1
             time.sleep(1.0)  # the recorder lingers after the last stop for the final mark
         finally:
@@ -140,6 +136,16 @@ def _record_one(client: _Console, dep: LiveDeployment, rec_dir: Path, obj: str, 
                          {"seed": seed, "object": obj, "mode": "teleop", "source": "unimanual"},
                          max_s=preset.demo_max_s, last_stage="place", stage_names=("pick", "move", "place"))
     return {"object": obj, "seed": seed, **rec}
+
+
+def report_take(rec: dict[str, Any], bar: Any, say: Callable[[str], None]) -> None:
+    """One line per recorded take, kept or discarded and why, above the progress bar and in the run log."""
+    why = f", {rec['failure']}" if rec["failure"] else ""
+    line = (f"  {rec['episode']}: {'kept' if rec['kept'] else 'discarded'} "
+            f"({rec['sim_s']:.1f} s sim in {rec['wall_s']:.1f} s{why})")
+    bar.write(line)
+    if hasattr(say, "quiet"):
+        say.quiet(line)
 
 
 def record_episode(client: _Console, dep: LiveDeployment, rec_dir: Path, name: str, meta: dict[str, Any], *,
