@@ -35,7 +35,7 @@ import numpy as np
 
 from common.episode_reader import scan
 from common.errors import BiactError, MessageError
-from common.messages import CameraFrame, JointStateBlock
+from common.messages import CameraFrame, EpisodeEvent, JointStateBlock
 from common.recorded import record_schema, recorded_message
 from common.timing import ROW_NS, TICK_NS
 
@@ -124,8 +124,19 @@ def _decode_file(
     invalid: list[str] = []
     seen_cameras: set[str] = set()
 
+    resets: list[int] = []  # the sim world's reset tick, from the driver's {reset: 1, tick} mark
+
     def on_message(ch, msg) -> None:
-        if record_schema(ch) not in (JointStateBlock.SCHEMA, CameraFrame.SCHEMA):
+        schema = record_schema(ch)
+        if schema == EpisodeEvent.SCHEMA:
+            try:
+                ev = recorded_message(ch, msg)
+            except MessageError:
+                return  # an unreadable event costs nothing here; `biact inspect` reports it
+            if ev.event == "mark" and ev.meta.get("reset") and isinstance(ev.meta.get("tick"), int):
+                resets.append(int(ev.meta["tick"]))
+            return
+        if schema not in (JointStateBlock.SCHEMA, CameraFrame.SCHEMA):
             return
         try:
             m = recorded_message(ch, msg)
@@ -172,6 +183,10 @@ def _decode_file(
         per_arm[arm] = bl
         spans.append((bl[0].first_tick, bl[-1].first_tick + bl[-1].n))
     lo, hi = max(s[0] for s in spans), min(s[1] for s in spans)
+    if resets:
+        # A sim episode starts where its world was reset: the blocks before (the previous episode's last pose,
+        # in flight when the file opened) stay in the file and out of the data.
+        lo = max(lo, min(resets))
     if hi <= lo:
         raise DatasetError(f"{path}: the arms' state streams do not overlap in time")
     n = hi - lo
@@ -202,6 +217,10 @@ def _decode_file(
     h, w = image_size
     for cam in cams:
         fr = sorted(frames[cam], key=lambda m: m.seq)
+        if resets:  # frames rendered before the reset show the previous episode's world
+            fr = [m for m in fr if m.t_ns >= t_ns[0]]
+            if not fr:
+                raise DatasetError(f"{path}: camera {cam} has no frame after the sim world's reset")
         for a, b in zip(fr, fr[1:], strict=False):
             if b.seq != a.seq + 1:
                 raise DatasetError(f"{path}: camera {cam} frames {a.seq + 1}..{b.seq - 1} are missing")

@@ -10,7 +10,8 @@ Episode lifecycle (EpisodeEvent on biact/<rig>/episode):
            scripted operator, and enter `mode` (default: teleop). In teleop the operator's hand drives the
            leader at 1 kHz; in autonomous the leader is left alone and the follower follows chunks.
     stop / discard: the hand lets go, the pairs hold, and a final "mark" reports the stages.
-The driver itself publishes EpisodeEvent "mark"s: {stage: <name>, tick} when a stage latches, {failed: 1,
+The driver itself publishes EpisodeEvent "mark"s: {reset: 1, tick} at the first tick of the reset world,
+{stage: <name>, tick} when a stage latches, {failed: 1,
 reason} on failure, {operator_done: 1} when the scripted operator has finished its plan, and at stop {final:
 1, <stage>: 0|1 ..., success: 0|1}.
 
@@ -219,6 +220,9 @@ class SimBackend:
         self._marked = set()
         self._operator_done = False
         self.publish_world(driver)
+        # The first tick of the new world: blocks of earlier ticks (the previous episode's last pose) can
+        # reach the recorder after it opened this episode's file; readers start here.
+        self._mark(driver, {"reset": 1, "tick": driver.tick})
         log.info(
             "episode %s started (seed %d, object %s, mode %s)", self.episode, seed, self.object_name, mode
         )

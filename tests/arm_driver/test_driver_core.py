@@ -66,6 +66,8 @@ def test_sim_episode_lifecycle_with_the_scripted_operator(service) -> None:  # n
     assert p.mode == "hold" and b.episode is None
     metas = [m.meta for m in marks]
     assert all(m.event == "mark" and m.episode == "ep1" for m in marks)
+    # first the tick where the reset world begins (readers start the episode's data there)
+    assert metas[0]["reset"] == 1 and 0 <= metas[0]["tick"] <= d.tick
     final = metas[-1]
     assert final["final"] == 1 and final["object"] == "foam_ball"
     # every stage the final mark reports was also marked when it latched, in order

@@ -340,3 +340,34 @@ def test_marks_right_after_stop_still_go_into_the_episode(tmp_path, block_factor
     rec.close()
     c = rec.counters  # e1 whole, e2 cut short by the recorder's close
     assert (c["episodes_finished"], c["episodes_ok"], c["episodes_interrupted"], c["idle"]) == (2, 1, 1, 1)
+
+
+def test_a_sim_episode_starts_where_its_world_was_reset(tmp_path, block_factory, jpeg):
+    """The recorder opens the file on the start event, while the driver resets the world on its next tick: a
+    few blocks and frames of the previous episode's last pose land first. The driver's {reset: 1, tick} mark
+    says where the episode's world begins; the file keeps everything, the data starts there."""
+    rec = Recorder(RecorderConfig(rig=RIG, stop_linger_s=0.0), tmp_path)
+    rec.start()
+    ek, sk, ck = keys.episode(RIG), keys.state(RIG, "left"), keys.camera(RIG, "overhead")
+    rec.offer(ek, _ev("start", "reset", 0))
+    for t in range(0, 300, 10):
+        if t == 50:
+            mark = EpisodeEvent(seq=1, t_ns=time.time_ns(), rig=RIG, event="mark", episode="reset", task="t",
+                                meta={"reset": 1, "tick": 50})
+            rec.offer(ek, encode(mark))
+        rec.offer(sk, encode(block_factory(RIG, "left", 0, t)))
+    t0 = block_factory(RIG, "left", 0, 0).t_ns
+    for s in range(30):  # one frame every 10 ms of the same clock
+        frame = CameraFrame(seq=s, t_ns=t0 + s * 10_000_000, rig=RIG, camera="overhead", encoding="jpeg",
+                            width=320, height=180, data=jpeg)
+        rec.offer(ck, encode(frame))
+    rec.offer(ek, _ev("stop", "reset", 2))
+    rec.close()
+    path = tmp_path / "reset.mcap"
+    assert inspect_file(path).channels[sk].ticks == 300  # nothing dropped from the file
+    (ep,) = load_episodes([path], image_size=(18, 32), dabi=False)
+    assert ep.meta["first_tick"] == 50 and ep.t_ns[0] == t0 + 50_000_000
+    assert len(ep.images["overhead"]) == 25  # frames 5..29: none rendered before the reset
+    first = block_factory(RIG, "left", 0, 50).follower  # the reset world's first sample
+    want = np.stack([first.pos[0], first.vel[0], first.tau[0]])
+    np.testing.assert_allclose(ep.follower[0], want, rtol=1e-6, atol=1e-6)
