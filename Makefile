@@ -27,8 +27,13 @@ $(STAMP): pyproject.toml constraints.txt common/_wirefast.c services/arm_driver/
 demo: $(STAMP)
 	$(BIN)/biact demo
 
+# Two workers, whole files each (a file's fixtures, e.g. one trained checkpoint, stay with its tests): most
+# tests wait on real processes, sockets and 1 kHz loops, so two of them share two cores well.
+# `make test TEST_JOBS=0` runs the suite in one process.
+TEST_JOBS ?= 2
+
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest $(if $(filter 0,$(TEST_JOBS)),,-n $(TEST_JOBS) --dist loadfile)
 
 test-long: $(STAMP)
 	$(BIN)/python -m pytest -m long
