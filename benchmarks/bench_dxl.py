@@ -204,6 +204,7 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from common.motor_bus import BusFault
     from sim.dynamixel.process import EmulatorProcess
 
     counts = [int(x) for x in args.motors.split(",")]
@@ -218,8 +219,13 @@ def run(args: argparse.Namespace) -> int:
             for b, n, fast in configs:
                 if b != baud:
                     continue
-                m = _measure(emu.port, n, baud, fast, args.cycles, emu)
                 wb = wire_bytes(n, fast)
+                try:
+                    m = _measure(emu.port, n, baud, fast, args.cycles, emu)
+                except BusFault as exc:  # the emulator missed its replies (a busy host): say so, go on
+                    rows.append([f"{n} motors", f"{baud / 1e6:g}M", "fast" if fast else "plain", wb,
+                                 f"{wb * 10 / baud * 1e3:.3f}", "", f"bus fault: {str(exc)[:60]}", *[""] * 6])
+                    continue
                 wire_ms = wb * 10 / baud * 1e3
                 med_ms = m["median"] * 1e3
                 rows.append([
