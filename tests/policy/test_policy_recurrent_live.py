@@ -86,7 +86,9 @@ def test_lstm_served_live_steps_every_10_ms_and_resets_per_episode(tmp_path, lst
             pol = _status(client, "policy")
             drv = _status(client, "arm_driver")
             assert pol["replan_s"] == pytest.approx(0.01) and pol["chunk_size"] == 5
-            assert pol["recurrent_resets"] >= 2  # its first step, the start event / the switch
+            # its first step resets the state, and so do the start event and the switch to autonomous; when
+            # they all come before the server's first step (a busy host), they are one reset, rightly
+            assert pol["recurrent_resets"] >= 1
             assert drv.get("main.watchdog_holds", 0) == 0
             resets = pol["recurrent_resets"]
             client.events.put(EpisodeEvent(rig=RIG, event="start", episode="e2", task="pick_place",
