@@ -378,7 +378,7 @@ def _plot(traces: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]], pa
     fig, axes = plt.subplots(2, len(traces), figsize=(5 * len(traces), 6), squeeze=False, sharey="row")
     for c, (label, runs) in enumerate(traces.items()):
         for n, (pred, fpos, ftau) in enumerate(runs):
-            t = np.arange(len(fpos)) * 0.1  # one observation per replan (ACT execution: 0.1 s)
+            t = np.arange(len(fpos)) * 0.1  # one observation per replan of ACT's execution
             kw = {"alpha": 0.6, "lw": 0.8}
             first = n == 0
             axes[0, c].plot(t, pred[:, 0], color="tab:red", label="predicted leader" if first else None, **kw)

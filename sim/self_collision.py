@@ -72,7 +72,7 @@ class SelfContactProbe:
         self.pairs = np.array(pairs, dtype=np.int64)
         self._fromto = np.zeros(6)
         # A pair whose gap is the same in every configuration is a joint's own bearing faces (the OMX base and
-        # link 1 turn against each other 1 mm apart), not a collision: found on random poses and left out.
+        # link 1 turn against each other), not a collision: found on random poses and left out.
         lo, hi = np.array([self.arm.limits[j] for j in self.arm.joints]).T * self.scale
         rng = np.random.default_rng(0)
         gaps = np.array([self._distances(q) for q in rng.uniform(lo, hi, (32, len(lo)))])

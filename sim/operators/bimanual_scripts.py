@@ -99,14 +99,14 @@ def put_cup_ball(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[S
     ]
 
 
-EGG_GRASP_THRESHOLD = 0.12  # N*m felt: the egg is in hand (about 3 N per finger)
+EGG_GRASP_THRESHOLD = 0.12  # N*m felt: the egg is in hand
 EGG_GRASP_ABOVE = 0.004  # m above the egg's centre
 # m between the egg's bottom and its seat when the hand lets go: lower, and the follower (a few mm below its
 # leader under the egg's weight) wedges the egg between the fingers' V-grooves against the seat, a force spike
 # near the break limit; a centimetre's drop into a seat is what a careful person does with an egg cup
 EGG_RELEASE_CLEARANCE = 0.010
 EGG_CLOSE_SPEED = 0.5  # of the usual closing speed
-EGG_HOLD_LIMIT = 0.45  # N*m: the most the hand lets itself squeeze an egg (about 11 N per finger)
+EGG_HOLD_LIMIT = 0.45  # N*m: the most the hand lets itself squeeze an egg (well under its break limit)
 
 
 def egg_handling(obs: dict[str, np.ndarray], rng: np.random.Generator) -> list[Step]:

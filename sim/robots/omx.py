@@ -51,7 +51,7 @@ GRIPPER_ARMATURE = 0.004  # the gripper motor carries no arm load; a lighter ref
 # a soft spring (default solref): a contact that pushes a finger open harder than the gripper's current cap
 # can resist (the arm folded onto its own base drives a finger into it) sank it far enough past the limit to
 # read past pos_max, which no controller can prevent. So a hard stop: the shortest time constant MuJoCo keeps
-# stable (two steps at the 1 ms step; its refsafe raises it at coarser steps) and an impedance near 1.
+# stable (two timesteps of the world; its refsafe raises it at coarser steps) and an impedance near 1.
 GRIPPER_STOP_SOLREF = (0.002, 1.0)
 GRIPPER_STOP_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
 

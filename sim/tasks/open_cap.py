@@ -30,7 +30,7 @@ from sim.tasks.bimanual import BOTTLE, CAP, FALLEN_Z, LIFT_MIN, BimanualTask, Fr
 
 BOTTLE_START = (0.21, -0.18)
 START_JITTER = 0.02
-NECK_TOP = 0.082  # m above the bottle's bottom (sim.tasks.bimanual.BOTTLE: 70 mm body, 12 mm neck)
+NECK_TOP = 0.082  # m above the bottle's bottom (sim.tasks.bimanual.BOTTLE: its body and neck)
 CAP_HEIGHT = 0.018
 THREAD_FRICTION = 0.06  # N*m: a cap whose seal is broken turns against a few hundredths of a N*m
 OFF_ANGLE = np.pi  # rad: half a turn and the thread is off

@@ -71,7 +71,7 @@ class PutCupBallTask(BimanualTask):
 
     def bind(self, m: mujoco.MjModel) -> None:
         self.cup, self.ball, self.stand = (FreeBody.bind(m, n) for n in ("cup", "ball", "ball_stand"))
-        # the ball's resting height on its stand's seat (seat spheres 11 mm above the stand's bottom)
+        # the ball's resting height on its stand's seat (sim.tasks.bimanual.seat_height)
         from sim.tasks.bimanual import SEAT_BALL_R, seat_height
 
         r = BALL.width / 2

@@ -124,7 +124,7 @@ def test_path_velocity_replaces_a_full_chunks_velocity_rows_and_keeps_its_torque
     class Msg:
         t0_ns, dt_ns, obs_t_ns, seq, model, fields = 0, 10 * MS, 0, 1, "m", ["pos", "vel", "tau"]
         ref = ramp_chunk(0, slope=2.0).ref.astype(np.float32)
-        ref[:, 1, :] = 0.5  # the regressed velocity: a quarter of the path's 2 rad/s
+        ref[:, 1, :] = 0.5  # the regressed velocity: a quarter of the path's slope
 
     for path_velocity, want_vel in ((False, 0.5), (True, 2.0)):
         ex = ChunkExecutor(J, timeout_s=0.1, blend_s=0.0, path_velocity=path_velocity)

@@ -115,7 +115,7 @@ def link(session) -> Link:  # noqa: ANN001
     while time.monotonic() < end and lk.latest().mode != "hold":  # autonomous holds until a chunk covers now
         time.sleep(0.02)
     assert lk.latest().mode == "hold"
-    # The arm sagged while the driver started idle (no current): let the hold settle it for 2 s of sim time
+    # The arm sagged while the driver started idle (no current): let the hold settle it on sim time
     # (a loaded machine slows the world, so wall time would cut the settling short).
     held = lk.latest().t_ns
     end = time.monotonic() + 40
@@ -244,7 +244,7 @@ def test_worst_valid_chunks_keep_the_follower_within_its_limits(link) -> None:  
         dist, speed = OFFSETS - pos @ NORMALS.T, vel @ NORMALS.T
         engaged = int(np.sum((speed**2 - lim.plane_two_a[0] * dist > -lim.plane_two_a[0] * ROBOT.walls.margin)
                              .any(axis=1)))
-        clearance = min(probe.min_clearance(q) for q in pos[::5])  # the reported pose every 5 ms
+        clearance = min(probe.min_clearance(q) for q in pos[::5])  # every fifth reported pose
         report[pattern] = (excursion.max(), (np.abs(cur).max(axis=0) / CURRENT_LIMIT).max(), past_plane,
                            clearance)
         print(f"{pattern:>18}: largest excursion {excursion.max():+.4f} rad (per joint "

@@ -48,7 +48,7 @@ def test_the_gripper_stop_holds_a_finger_pushed_open_harder_than_the_motor_can_r
     pos, vel, cur = np.zeros(5), np.zeros(5), np.zeros(5)
     for finger in (sub, main):
         worst = -np.inf
-        for t in range(1500):  # from just over the motor's force to three times it over 0.5 s, then held
+        for t in range(1500):  # from just over the motor's force to three times it, then held
             bus.write_current(close)
             d.qfrc_applied[:] = 0.0
             d.qfrc_applied[finger.dofadr[0]] = MOTOR_FORCE * (1.05 + 1.95 * min(t / 500, 1.0))
@@ -95,7 +95,7 @@ def test_a_chunk_that_folds_the_arm_onto_its_base_keeps_the_gripper_within_its_l
         session.run(max_ticks=500)
         tau = 0.999 * (1 + chunks.ref_tolerance) * ROBOT.array("k_t") * CURRENT_LIMIT
         excursion, peak_current, push = np.full(5, -np.inf), np.zeros(5), 0.0
-        for seq in range(20):  # 2 s of the chunk-safety test's tau_up: hold here, torque at its bound upward
+        for seq in range(20):  # the chunk-safety test's tau_up: hold here, torque at its bound upward
             now = session.rig.now_ns() - 10_000_000  # planned on the last state block, as a policy does
             ref = np.zeros((100, 3, 5))
             ref[:, 0, :] = pair.controller.follower.pos

@@ -124,7 +124,7 @@ def test_compiled_tick_matches_numpy_over_10s_in_every_mode(robot):
     cfg = dataclasses.replace(cfg, gains=tuple(dataclasses.replace(g, auto_band=0.05, auto_soft=0.3)
                                                if j == cfg.n - 1 else g for j, g in enumerate(cfg.gains)))
     cfg = _with_crossing_planes(cfg)
-    worst, seen, walls, planes = _run(cfg, 10_000, seed=3, switch_every=400)  # 10 s at 1 kHz; blends of 50 ms
+    worst, seen, walls, planes = _run(cfg, 10_000, seed=3, switch_every=400)  # the 10 s of ticks
     assert seen == set(MODES), f"schedule missed {set(MODES) - seen}"
     assert walls > 100, f"only {walls} ticks reached a wall or the speed limit: the limiter went untested"
     assert planes > 100, f"only {planes} ticks reached a keep-out plane: the keep-out went untested"

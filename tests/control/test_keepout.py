@@ -177,7 +177,7 @@ def test_far_from_the_keepout_the_law_passes_and_at_its_plane_no_law_pushes_furt
 # -- on real physics -----------------------------------------------------------------------------------------
 
 START = np.array([0.0, -0.2, 0.3, 0.5, 0.6])  # the control tests' home pose, gripper half open
-TICKS = 2000  # 2 s at 1 kHz: the fold takes well under one
+TICKS = 2000  # the fold takes well under half of them
 
 
 def _self_contacts(m: mujoco.MjModel, d: mujoco.MjData, arm: str) -> list[str]:

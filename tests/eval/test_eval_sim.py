@@ -215,7 +215,7 @@ def test_recurrent_lstm_runs_closed_loop_in_lockstep(ckpt_lstm, tmp_path) -> Non
         rig.close()
     for r in results:
         assert r.recurrent_resets == 1
-        assert 95 <= r.inferences <= 101  # 100 steps in 1 s (the first pause comes one block in)
+        assert 95 <= r.inferences <= 101  # a step per replan over max_s (the first pause comes one block in)
         assert r.law == "bilateral" and r.watchdog_holds == 0
         # a model trained for 3 steps may now and then predict a leader velocity past the joint's limit: the
         # driver refusing that one-row chunk is its safety rule at work; anything else refused is a bug

@@ -41,7 +41,7 @@ def test_smoke_experiment_runs_end_to_end_and_resumes(tmp_path, capsys) -> None:
     assert {t["seed"] for t in trials} == {2000, 2001}  # fresh test seeds, the same for every variant
     by = {t["variant"]: t for t in trials}
     assert by["lstm"]["execution"]["replan_s"] == 0.01 and by["lstm"]["recurrent_resets"] == 1
-    assert by["lstm"]["inferences"] > 150  # a step every 10 ms of the 2 s
+    assert by["lstm"]["inferences"] > 150  # most of its trial's steps: one per replan_s
     assert by["biact"]["law"] == "bilateral" and by["biact-noforce"]["law"] == "position"
     assert all(t["start_xy"] and t["trace"] for t in trials)
     md = (out / "results.md").read_text()

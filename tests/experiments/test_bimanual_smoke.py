@@ -65,7 +65,7 @@ def test_smoke_bimanual_experiment_runs_end_to_end_and_resumes(tmp_path, capsys,
         ("act-unilateral", 2000), ("act-unilateral", 2001), ("biact", 2000), ("biact", 2001)]
     by = {t["variant"]: t for t in trials}
     assert by["biact"]["law"] == "bilateral" and by["act-unilateral"]["law"] == "position"
-    assert all(t["inferences"] >= 10 and t["chunks_rejected"] == {} for t in trials)  # a chunk per 0.1 s
+    assert all(t["inferences"] >= 10 and t["chunks_rejected"] == {} for t in trials)  # a chunk per replan
     assert all(set(t["stages"]) == set(PutCupBallTask.stage_names) for t in trials)
     assert all("start.cup_x" in t["physics"] and "ball.peak_grip_force_n" in t["physics"] for t in trials)
 

@@ -357,8 +357,9 @@ def test_a_sim_episode_starts_where_its_world_was_reset(tmp_path, block_factory,
             rec.offer(ek, encode(mark))
         rec.offer(sk, encode(block_factory(RIG, "left", 0, t)))
     t0 = block_factory(RIG, "left", 0, 0).t_ns
-    for s in range(30):  # one frame every 10 ms of the same clock
-        frame = CameraFrame(seq=s, t_ns=t0 + s * 10_000_000, rig=RIG, camera="overhead", encoding="jpeg",
+    for s in range(30):  # a frame at each block's first sample, on the blocks' clock
+        t_ns = block_factory(RIG, "left", 0, 10 * s).t_ns
+        frame = CameraFrame(seq=s, t_ns=t_ns, rig=RIG, camera="overhead", encoding="jpeg",
                             width=320, height=180, data=jpeg)
         rec.offer(ck, encode(frame))
     rec.offer(ek, _ev("stop", "reset", 2))

@@ -34,8 +34,8 @@ from policy_server.variants import ACT_EXECUTION, Execution
 
 VARIANTS = ("act-unilateral", "biact")  # the comparison first, the paper's row last
 TASKS = ("put_cup_ball", "egg_handling", "open_cap")  # the paper's order
-# sim seconds after the switch to autonomous before a trial is cut off: about 1.5x the scripted operator's
-# plan (sim.operators.bimanual.BimanualOperator.duration: about 9.5 s, 7 s and 20 s), for a slower policy
+# sim seconds after the switch to autonomous before a trial is cut off: longer than the scripted operator's
+# plan for the task (sim.operators.bimanual.BimanualOperator.duration), for a slower policy
 MAX_S = {"put_cup_ball": 15.0, "egg_handling": 12.0, "open_cap": 30.0}
 
 
