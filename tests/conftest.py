@@ -17,7 +17,8 @@ from typing import Any
 
 import pytest
 
-from common.transport import TransportConfig, open_session
+from common import keys
+from common.transport import TransportConfig, open_session, query_status
 
 
 def _free_port() -> int:
@@ -33,6 +34,24 @@ def _wait_for(pred: Callable[[], Any], timeout: float = 5.0, interval: float = 0
         if value or time.monotonic() > deadline:
             return value
         time.sleep(interval)
+
+
+def wait_until(pred: Callable[[], Any], timeout: float, what: str) -> Any:
+    """Poll pred() until it is truthy and return it; AssertionError naming `what` after timeout seconds."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def service_status(client: Any, rig: str, service: str) -> dict[str, float]:
+    """A running service's status counters and stats in one dict ({} while it does not answer), asked over
+    a biact.demo.RigClient's session."""
+    st = query_status(client.session, keys.status(rig, service))
+    return {**st[0].counters, **st[0].stats} if st else {}
 
 
 @pytest.fixture

@@ -15,7 +15,9 @@ import pytest
 from biact.demo import RIG, LiveDeployment, RigClient, write_deployment
 from common import keys
 from common.messages import EpisodeEvent
-from common.transport import alive_now, query_status
+from common.transport import alive_now
+from tests.conftest import service_status
+from tests.conftest import wait_until as _wait
 
 pytestmark = pytest.mark.slow
 
@@ -36,20 +38,7 @@ def _server_pids(*marks: Path) -> list[int]:
 
 
 def _counters(client: RigClient) -> dict[str, float]:
-    st = query_status(client.session, keys.status(RIG, "arm_driver"))
-    if not st:
-        return {}
-    return {**st[0].counters, **st[0].stats}
-
-
-def _wait(pred, timeout: float, what: str):  # noqa: ANN001, ANN202
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+    return service_status(client, RIG, "arm_driver")
 
 
 @pytest.fixture(scope="module")

@@ -12,27 +12,16 @@ from pathlib import Path
 import pytest
 
 from biact.demo import RIG, LiveDeployment, RigClient, write_deployment
-from common import keys
 from common.errors import ConfigError
 from common.messages import Command, EpisodeEvent
-from common.transport import query_status
+from tests.conftest import service_status
+from tests.conftest import wait_until as _wait
 
 pytestmark = pytest.mark.slow
 
 
 def _status(client: RigClient, service: str) -> dict[str, float]:
-    st = query_status(client.session, keys.status(RIG, service))
-    return {**st[0].counters, **st[0].stats} if st else {}
-
-
-def _wait(pred, timeout: float, what: str):  # noqa: ANN001, ANN202
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+    return service_status(client, RIG, service)
 
 
 @pytest.fixture(scope="module")
