@@ -114,9 +114,8 @@ def test_current_limits_and_soft_walls(omx_cfg):
     hi = omx_cfg.array("pos_max")
     ctl2.set_mode("hold")
     q = hi - 0.02  # inside the 0.08 rad margin
-    ctl2.step(q, np.zeros(5), q, np.zeros(5))
-    tau = ctl2.tau_ref.copy()
-    assert np.all(tau < 0) and np.all(ctl2.limiter.active == 1.0)
+    il, if_ = ctl2.step(q, np.zeros(5), q, np.zeros(5))
+    assert np.all(il < 0) and np.all(if_ < 0) and np.all(ctl2.limiter.active == 1.0)
 
 
 def test_filters_stay_stable_across_missed_and_huge_ticks():

@@ -90,8 +90,8 @@ def test_a_config_without_keepout_planes_has_none(tmp_path) -> None:  # noqa: AN
 
 def reference(cfg, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray) -> np.ndarray:  # noqa: ANN001
     """control/limits.py's docstring for one arm row, scalar by scalar: over-speed fade, keep-out fade,
-    keep-out spring, damper and braking, then the joint walls (which fade that push too) and the over-speed
-    damper."""
+    keep-out spring, damper and braking, the coupled fade, then the joint walls (which fade that push too)
+    and the over-speed damper."""
     w = cfg.walls
     tau = desired.copy()
     normals, offsets = cfg.keepout_planes()
@@ -118,6 +118,21 @@ def reference(cfg, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray) -> np.
         moving = np.clip(np.sign(n) * vel / w.brake_band, 0.0, 1.0)
         brake = min(1.0, PLANE_BRAKE_MARGIN * w.brake) * cap
         tau -= (w.kp * pen + w.kd * v * (1.0 if pen > 0 else 0.0)) * n + over * moving * np.sign(n) * brake
+    # the coupled fade: each joint's envelope fades its group's pushes in its braking direction
+    coupling = w.coupling(cfg.joints)
+    up, down = np.zeros(cfg.n), np.zeros(cfg.n)
+    for j, g in enumerate(cfg.gains):
+        mid, half = 0.5 * (g.pos_min + g.pos_max), 0.5 * (g.pos_max - g.pos_min)
+        s = math.copysign(1.0, pos[j] - mid) if pos[j] != mid else 0.0
+        d = half - abs(pos[j] - mid)
+        v_ok = math.sqrt(2 * w.brake * cap[j] / g.j_n * max(d - w.reserve, 0.0))
+        over = min(max((s * vel[j] - v_ok) / w.brake_band, 0.0), 1.0)
+        up[j], down[j] = over * (s < 0), over * (s > 0)
+    for k in range(cfg.n):
+        f_up = min(float(up @ coupling[:, k]), 1.0)
+        f_down = min(float(down @ coupling[:, k]), 1.0)
+        tau[k] -= max(tau[k], 0.0) * f_up
+        tau[k] -= min(tau[k], 0.0) * f_down
     for j, g in enumerate(cfg.gains):
         a_b = w.brake * cap[j] / g.j_n
         mid, half = 0.5 * (g.pos_min + g.pos_max), 0.5 * (g.pos_max - g.pos_min)
@@ -125,9 +140,10 @@ def reference(cfg, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray) -> np.
         d = half - abs(pos[j] - mid)
         pen = max(w.margin - d, 0.0)
         r = min(pen / w.margin, 1.0)
-        over = min(max((s * vel[j] - math.sqrt(2 * a_b * max(d, 0.0))) / w.brake_band, 0.0), 1.0)
+        over = min(max((s * vel[j] - math.sqrt(2 * a_b * max(d - w.reserve, 0.0))) / w.brake_band, 0.0), 1.0)
         t_in = max(s * tau[j], 0.0)
-        kept = t_in * (1 - r) * (1 - over)
+        sat = min(t_in, cap[j]) if pen > 0 or over > 0 else t_in
+        kept = sat * (1 - r) * (1 - over)
         tau[j] += s * (kept - t_in - w.kp * pen - cap[j] * over) - w.kd * vel[j] * (1.0 if pen > 0 else 0.0)
         sv = math.copysign(1.0, vel[j]) if vel[j] != 0 else 0.0
         tau[j] -= cfg.vel_limit_damping * max(abs(vel[j]) - g.vel_limit, 0.0) * sv

@@ -16,9 +16,10 @@ from services.arm_driver.control import JointLimiter, load_robot_config
 
 @pytest.fixture(scope="module")
 def cfg():
-    # the joint walls alone: the keep-out planes (tests/control/test_keepout.py) would act too where these
-    # tests put several joints at their limits at once
-    return dataclasses.replace(load_robot_config("omx"), keepout=())
+    # the joint walls alone: the keep-out planes and the coupled fade (tests/control/test_keepout.py) would
+    # act too where these tests put several joints at their limits at once
+    omx = load_robot_config("omx")
+    return dataclasses.replace(omx, keepout=(), walls=dataclasses.replace(omx.walls, coupled=()))
 
 
 def reference(cfg, pos: float, vel: float, desired: float, j: int) -> float:  # noqa: ANN001
@@ -35,10 +36,11 @@ def reference(cfg, pos: float, vel: float, desired: float, j: int) -> float:  # 
     d = half - abs(pos - mid)
     pen = max(w.margin - d, 0.0)
     r = min(pen / w.margin, 1.0)
-    v_ok = math.sqrt(2.0 * a_b * max(d, 0.0))
+    v_ok = math.sqrt(2.0 * a_b * max(d - w.reserve, 0.0))
     over = min(max((s * vel - v_ok) / w.brake_band, 0.0), 1.0)
     t_in = max(s * desired, 0.0)
-    kept = t_in * (1.0 - r) * (1.0 - over)
+    sat = min(t_in, tau_cap) if pen > 0 or over > 0 else t_in
+    kept = sat * (1.0 - r) * (1.0 - over)
     desired += s * (kept - t_in - w.kp * pen - tau_cap * over) - w.kd * vel * (1.0 if pen > 0 else 0.0)
     desired -= cfg.vel_limit_damping * max(abs(vel) - g.vel_limit, 0.0) * sv
     return desired
@@ -91,7 +93,9 @@ def test_in_the_wall_the_law_fades_out(cfg) -> None:  # noqa: ANN001
     for depth in (0.25, 0.5, 0.75):
         pos = (hi - m + depth * m)[None]
         out = lim.enforce(pos, np.zeros((1, cfg.n)), np.full((1, cfg.n), 3.0), 1e-3)
-        np.testing.assert_allclose(out[0], 3.0 * (1 - depth) - cfg.walls.kp * depth * m)
+        # inside the wall the push counts at most the current cap's torque (the gripper's is below 3 N*m)
+        push = np.minimum(3.0, cfg.array("k_t") * cfg.array("current_limit"))
+        np.testing.assert_allclose(out[0], push * (1 - depth) - cfg.walls.kp * depth * m)
     # motion away from the limit, and a law pulling away, are left alone (only the wall's spring adds)
     pos = (hi - 0.5 * m)[None]
     out = lim.enforce(pos, np.zeros((1, cfg.n)), np.full((1, cfg.n), -2.0), 1e-3)
@@ -104,7 +108,7 @@ def test_an_approach_faster_than_the_envelope_brakes_with_the_full_torque(cfg) -
     cap = cfg.array("k_t") * cfg.array("current_limit")
     a_b = cfg.walls.brake * cap / cfg.array("j_n")
     d = 0.3  # outside the soft wall
-    v_ok = np.sqrt(2 * a_b * d)
+    v_ok = np.sqrt(2 * a_b * (d - cfg.walls.reserve))
     pos = (hi - d)[None]
     slow = lim.enforce(pos, (0.9 * np.minimum(v_ok, cfg.array("vel_limit")))[None], np.full((1, cfg.n), 1.0),
                        1e-3)
@@ -173,3 +177,56 @@ def test_worst_law_on_a_heavy_plant_never_passes_the_limit(cfg, joint, side) -> 
         worst = max(worst, side * (pos[0, j] - limit))
     assert i_peak <= g.current_limit
     assert worst < 0.0, f"{joint} went {worst:.4f} past its limit"
+
+
+# -- coupled joints (walls.coupled) ----------------------------------------------------------------------
+
+
+def test_a_joint_braking_at_its_limit_fades_the_pushes_of_its_group_that_would_carry_it_on() -> None:
+    omx = dataclasses.replace(load_robot_config("omx"), keepout=())
+    assert omx.walls.coupled == (("j2", "j3", "j4"),), "the OMX's pitch joints are one coupled group"
+    j1, j2, j3, j4, grip = range(5)
+    lo = omx.array("pos_min")
+    pos, vel = np.zeros((1, 5)), np.zeros((1, 5))
+    pos[0, j2], vel[0, j2] = lo[j2] + 0.005, -1.0  # 5 mrad from its lower limit, toward it: full braking
+    lim = JointLimiter(omx, 1)
+    up = lim.enforce(pos, vel, np.full((1, 5), 2.0), 1e-3)
+    assert lim.braking[0, j2] == 1.0 and up[0, j2] > 0  # j2 itself brakes upward
+    # the elbow's and the wrist's upward pushes (which push the upper arm down) are gone; the others stay
+    assert up[0, j3] == 0.0 and up[0, j4] == 0.0 and up[0, j1] == 2.0 and up[0, grip] == 2.0
+    # their pushes the other way do not carry j2 on: untouched
+    down = lim.enforce(pos, vel, np.full((1, 5), -2.0), 1e-3)
+    assert down[0, j3] == -2.0 and down[0, j4] == -2.0
+    # half the envelope's band over it: half the push faded
+    # over = (v_in - v_ok) / band, v_in = -vel here
+    v_ok = math.sqrt(lim.two_a_brake[0, j2] * max(0.005 - omx.walls.reserve, 0.0))
+    vel[0, j2] = -(v_ok + 0.5 * omx.walls.brake_band)
+    half = lim.enforce(pos, vel, np.full((1, 5), 2.0), 1e-3)
+    assert lim.braking[0, j2] == pytest.approx(0.5) and half[0, j3] == pytest.approx(1.0)
+    # without the group, a neighbour's push passes
+    alone = dataclasses.replace(omx, walls=dataclasses.replace(omx.walls, coupled=()))
+    vel[0, j2] = -1.0
+    assert JointLimiter(alone, 1).enforce(pos, vel, np.full((1, 5), 2.0), 1e-3)[0, j3] == 2.0
+
+
+@pytest.mark.parametrize(("line", "problem"), [
+    ('coupled = [["j2", "j9"]]', "unknown joint 'j9'"),
+    ('coupled = [["j2"]]', "two or more joints"),
+    ('coupled = [["j2", "j3"], ["j3", "j4"]]', "more than one group"),
+])
+def test_a_bad_coupled_group_names_the_file_the_field_and_what_is_allowed(tmp_path, line, problem) -> None:  # noqa: ANN001
+    from pathlib import Path
+
+    from common.errors import ConfigError
+
+    omx = load_robot_config("omx")
+    text = Path(omx.source).read_text()
+    assert 'coupled = [["j2", "j3", "j4"]]' in text
+    path = tmp_path / "robot.toml"
+    path.write_text(text.replace('coupled = [["j2", "j3", "j4"]]', line))
+    with pytest.raises(ConfigError) as err:
+        load_robot_config(path)
+    assert err.value.file == str(path) and err.value.field.startswith("walls.coupled[")
+    assert problem in str(err.value)
+    if "unknown" in problem:
+        assert "j1, j2, j3, j4, gripper" in str(err.value)

@@ -35,8 +35,8 @@ enum { C_NONE, C_DOB, C_GRAV };
     X(out, 2) X(blend_from, 2) X(blend_off, 2) X(hold_pos, 2) X(hold_kp, 2) X(hold_kd, 2) X(k_t, 2)           \
     X(ref_pos, 1) X(ref_vel, 1) X(ref_tau, 1) X(kp, 1) X(kd, 1) X(kf, 1) X(auto_band, 1) X(auto_give, 1)      \
     X(grav, 2) X(fric, 2) X(total, 2) X(grav_a, 0) X(grav_b, 0) X(grav_c, 2) X(grav_s, 2) X(fc, 2) X(fv, 2)   \
-    X(inv_eps, 2) X(lim_mid, 2) X(lim_half, 2) X(tau_cap, 2) X(two_a_brake, 2) X(vel_limit, 2)                \
-    X(current_limit, 2) X(active, 2) X(braking, 2)
+    X(inv_eps, 2) X(lim_mid, 2) X(lim_half, 2) X(lim_reserve, 2) X(tau_cap, 2) X(two_a_brake, 2) X(vel_limit, 2)                \
+    X(current_limit, 2) X(active, 2) X(braking, 2) X(coupling, 0)
 
 /* The keep-out planes' buffers (limits.JointLimiter): per row and plane ([2, K]) or per plane and joint ([K, n]). */
 #define PLANE_BUFFERS(X)                                                                                     \
@@ -52,6 +52,7 @@ typedef struct {
     PyObject_HEAD
     int n;
     int n_planes; /* keep-out planes, 0..MAX_PLANES */
+    int has_coupling; /* any coupled joints (walls.coupled) */
     BUFFERS(DECL)
     PLANE_BUFFERS(DECL)
     double *momentum; /* NULL: the RFOB uses J_n * g * v (parametric model) */
@@ -225,7 +226,7 @@ static void law(Kernel *k) {
 /* -- limiter (limits.JointLimiter): kept as one function so a change there ports here in one place ----------
  * limits.py's module docstring has the equations (walls the law cannot push through, the braking envelope,
  * over-speed, the keep-out planes); this is the same arithmetic per element, in numpy's order: over-speed
- * fade, keep-out fade, keep-out spring, damper and braking, joint walls and the over-speed damper. numpy takes
+ * fade, keep-out fade, keep-out spring, damper and braking, coupled fade, joint walls, over-speed damper. numpy takes
  * its full path for every joint and plane when any of them needs it; for a joint or a (row, plane) that does
  * not (outside its walls, under vel_limit, inside the envelope) that path adds exact zeros, so skipping it
  * here gives the same numbers. */
@@ -238,7 +239,7 @@ static void limiter_enforce(Kernel *k, double *desired) {
         const double v = k->vel[x], c = k->pos[x] - k->lim_mid[x];
         const double d = k->lim_half[x] - fabs(c); /* distance to the nearest hard limit */
         const double ov = fabs(v) - k->vel_limit[x];
-        need[x] = np_max(np_max(v * v - k->two_a_brake[x] * d, ov), margin - d) > 0.0;
+        need[x] = np_max(np_max(v * v - (d - k->lim_reserve[x]) * k->two_a_brake[x], ov), margin - d) > 0.0;
         if (!need[x]) continue;
         /* over-speed: the law's push along the motion fades out past vel_limit */
         const double keep = np_min(np_max(ov * inv_band, 0.0), 1.0);
@@ -304,6 +305,33 @@ static void limiter_enforce(Kernel *k, double *desired) {
             }
         }
     }
+    /* coupled fade (limits.py "Coupled joints"): each joint's braking envelope fades its group's pushes in its
+     * braking direction, before the joint walls so that a joint's own wall and braking are never faded */
+    if (k->has_coupling) {
+        double up[128], dn[128];
+        for (int x = 0; x < 2 * n; x++) {
+            up[x] = dn[x] = 0.0;
+            if (!need[x]) continue; /* outside its walls and inside its envelope: over is 0 */
+            const double v = k->vel[x], c = k->pos[x] - k->lim_mid[x];
+            const double d = k->lim_half[x] - fabs(c), s = np_sign(c);
+            const double t = sqrt(np_max(d - k->lim_reserve[x], 0.0) * k->two_a_brake[x]);
+            const double over = np_min(np_max((s * v - t) * inv_band, 0.0), 1.0);
+            up[x] = np_max(-s, 0.0) * over;
+            dn[x] = np_max(s, 0.0) * over;
+        }
+        for (int r = 0; r < 2; r++) {
+            double *dr = desired + r * n;
+            const double *ur = up + r * n, *nr = dn + r * n;
+            for (int q = 0; q < n; q++) {
+                double fu = 0.0, fd = 0.0;
+                for (int j = 0; j < n; j++) fu += ur[j] * k->coupling[j * n + q];
+                for (int j = 0; j < n; j++) fd += nr[j] * k->coupling[j * n + q];
+                fu = np_min(fu, 1.0), fd = np_min(fd, 1.0);
+                dr[q] -= np_max(dr[q], 0.0) * fu;
+                dr[q] -= np_min(dr[q], 0.0) * fd;
+            }
+        }
+    }
     /* joint walls */
     for (int x = 0; x < 2 * k->n; x++) {
         if (!need[x]) {
@@ -319,12 +347,13 @@ static void limiter_enforce(Kernel *k, double *desired) {
         const double in_wall = np_sign(pen);
         double keep = np_max(pen * (-1.0 / margin) + 1.0, 0.0);
         /* braking envelope */
-        double t = sqrt(np_max(d, 0.0) * k->two_a_brake[x]);
+        double t = sqrt(np_max(d - k->lim_reserve[x], 0.0) * k->two_a_brake[x]);
         const double over = np_min(np_max((s * v - t) * inv_band, 0.0), 1.0);
         k->braking[x] = over;
         keep *= 1.0 - over;
         const double tin = np_max(s * desired[x], 0.0);
-        t = tin * (keep - 1.0);
+        const double engaged = np_max(np_sign(over), in_wall); /* saturate the push where the wall acts */
+        t = (tin - np_max(tin - k->tau_cap[x], 0.0) * engaged) * keep - tin;
         t -= pen * k->wall_kp;
         t -= k->tau_cap[x] * over;
         desired[x] += t * s;
@@ -371,14 +400,16 @@ static int tick(Kernel *k, double dt) {
     observers_velocity(k, dt);
     if (model_update(k, k->py_pos, dt, 1) < 0) return -1;
     observers_torque(k, dt);
-    if (k->mode == M_IDLE) {
+    const int idle = k->mode == M_IDLE;
+    if (idle) {
         for (int x = 0; x < n2; x++) k->out[x] *= 0.0;
     } else {
         law(k);
-        limiter_enforce(k, k->tau_ref);
-        for (int x = 0; x < n2; x++) k->out[x] = (k->tau_ref[x] + k->comp[x]) / k->k_t[x];
+        for (int x = 0; x < n2; x++) k->out[x] = k->tau_ref[x] + k->comp[x];
     }
     blend(k, dt);
+    if (!idle) limiter_enforce(k, k->out); /* law + compensation + blend, in N*m: see pair.py */
+    for (int x = 0; x < n2; x++) k->out[x] /= k->k_t[x];
     limiter_clip_current(k, k->out);
     k->ticks++;
     return 0;
@@ -552,6 +583,8 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kwds) {
     if (take_buffer(k, bufs, #name, (Py_ssize_t)k->n_planes * ((rows) ? (rows) : n), &k->name) < 0) return -1;
     PLANE_BUFFERS(TAKE)
 #undef TAKE
+    k->has_coupling = 0;
+    for (int x = 0; x < n * n; x++) k->has_coupling |= k->coupling[x] != 0.0;
     k->momentum = NULL;
     if (PyDict_GetItemString(bufs, "momentum") && take_buffer(k, bufs, "momentum", 2 * n, &k->momentum) < 0)
         return -1;

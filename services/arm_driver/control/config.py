@@ -7,7 +7,10 @@ deployment may point at its own copy by path. Layout:
                  estop_damping, vel_limit_damping
     [walls]      margin (rad inside each limit where the soft wall starts), kp (N*m/rad), kd (N*m*s/rad),
                  brake (fraction of the motor's deceleration the braking envelope counts on), brake_band
-                 (rad/s over the envelope at which braking is full); see control/limits.py
+                 (rad/s over the envelope at which braking is full), reserve (rad inside the limit where the
+                 envelope aims to stop), coupled (groups of joints on parallel
+                 axes, e.g. [["j2", "j3", "j4"]]: a joint braking at its limit fades its group's pushes
+                 that would carry it on); see control/limits.py
     [joints.<name>]  one table per joint with the JointGains fields below
     [gravity]    chain (pitch joints, base first), cos, sin, offset: the parametric gravity model
                  tau_j = sum_{k in chain, k >= j} cos[k]*cos(phi_k) + sin[k]*sin(phi_k),
@@ -74,6 +77,24 @@ class WallConfig:
     # real inertia above J_n and for gravity pulling toward the limit.
     brake: float = 0.1  # fraction of the motor's deceleration the envelope counts on, in (0, 1]
     brake_band: float = 0.2  # rad/s over the envelope at which the braking torque is full
+    # rad inside the limit where the envelope aims to stop: a joint's coupled neighbours and gravity can still
+    # speed it up while it brakes (their own walls brake at full torque too), so the stop keeps a reserve
+    reserve: float = 0.0
+    # Groups of joints on parallel axes (a pitch chain): one joint's torque reacts on the others (a distal
+    # motor pushes its proximal link back, a proximal one leaves the distal link behind), so a joint braking
+    # toward its limit fades its group's pushes in its braking direction (control/limits.py)
+    coupled: tuple[tuple[str, ...], ...] = ()
+
+    def coupling(self, joints: tuple[str, ...]) -> np.ndarray:
+        """[J, J] with 1.0 at (j, k) for two different joints of one coupled group."""
+        c = np.zeros((len(joints), len(joints)))
+        for group in self.coupled:
+            idx = [joints.index(j) for j in group]
+            for a in idx:
+                for b in idx:
+                    if a != b:
+                        c[a, b] = 1.0
+        return c
 
 
 @dataclass
@@ -226,6 +247,20 @@ def _validate(cfg: RobotConfig) -> None:
     for k in ("kp", "kd"):
         if getattr(w, k) < 0.0:
             raise ConfigError(f, f"walls.{k}", f"must be >= 0, got {getattr(w, k)}")
+    if not 0.0 <= w.reserve < w.margin:
+        raise ConfigError(f, "walls.reserve", f"must be in [0, walls.margin = {w.margin}), got {w.reserve}")
+    seen: set[str] = set()
+    for g, group in enumerate(w.coupled):
+        if not isinstance(group, (list, tuple)) or len(group) < 2:
+            raise ConfigError(f, f"walls.coupled[{g}]",
+                              f"expected a list of two or more joints, got {group!r}", ", ".join(cfg.joints))
+        for j in group:
+            if j not in cfg.joints:
+                raise ConfigError(f, f"walls.coupled[{g}]", f"unknown joint {j!r}", ", ".join(cfg.joints))
+            if j in seen:
+                raise ConfigError(f, f"walls.coupled[{g}]", f"joint {j!r} is in more than one group")
+            seen.add(j)
+    w.coupled = tuple(tuple(group) for group in w.coupled)
     grav = cfg.gravity
     for j in grav.chain:
         if j not in cfg.joints:

@@ -2,9 +2,14 @@
 current limits.
 
 Shaped like ros2_control's joint limiter: `enforce(pos, vel, desired, dt)` adjusts the desired torque in
-place. Walls and velocity limits act on the torque reference (before the DOB compensation is added), so the
-observer treats them as commanded motion rather than as a disturbance to cancel; the current limit clips last,
-and nothing after it may exceed it.
+place. Walls and velocity limits act on the whole torque the controller asks for, the mode law's reference
+plus its compensation (the DOB's disturbance estimate, or gravity), just before it becomes a current; the
+current limit clips last, and nothing after it may exceed it. Not on the law's reference alone: a DOB
+estimate lags the disturbance it cancels, and when a neighbouring joint's torque flips every few ticks (a
+chunk of jumping angles) the inertial coupling it cancels flips too, so a late estimate pushes toward the
+limit while the wall brakes; added after the walls and clipped with them to the current cap, it ate the
+braking, and the worst-chunk test saw a joint braked at its cap carried past its limit. The observers read
+the measured current, so they still see what the motor did.
 
 Why the walls are more than a spring: a mode law's torque reference is unbounded (a position error of a few
 radians times Kp, or a chunk's torque reference), and a DOB integrates whatever part of it the plant does not
@@ -20,11 +25,14 @@ limit found from mid = (pos_min + pos_max)/2, half = (pos_max - pos_min)/2:
     pen   = max(m - d, 0)                          depth into the soft wall (which starts m inside the limit)
     r     = min(pen / m, 1)                        0 at the wall's start, 1 at the limit and past it
     v_in  = s * vel                                speed toward that limit
-    v_ok  = sqrt(2 * a_b * max(d, 0))              fastest approach that can still stop at the limit, with
-                                                   a_b = walls.brake * tau_cap / J_n, tau_cap = K_t * I_limit
+    v_ok  = sqrt(2 * a_b * max(d - e, 0))          fastest approach that can still stop walls.reserve = e
+                                                   inside the limit, with a_b = walls.brake * tau_cap / J_n,
+                                                   tau_cap = K_t * I_limit
     over  = clip((v_in - v_ok) / walls.brake_band, 0, 1)    how far over that envelope (1: fully)
     t_in  = max(s * desired, 0)                    the law's push toward the limit
-    kept  = t_in * (1 - r) * (1 - over)           what the limiter lets through of it
+    sat   = min(t_in, tau_cap) if pen > 0 or over > 0 else t_in     a law's push is unbounded: where the
+                                                   wall acts, a fraction of it must not be the full current
+    kept  = sat * (1 - r) * (1 - over)             what the limiter lets through of it
     desired += s * (kept - t_in - walls.kp * pen - tau_cap * over) - walls.kd * vel * [pen > 0]
 
 Before those (on the law's torque alone), over-speed: with sv = sign(vel),
@@ -36,8 +44,8 @@ however hard the law pushes, it balances the wall's spring before the limit), th
 wall push back, and an approach faster than the braking envelope drops the push at once and brakes with the
 full motor torque. Motion away from a
 limit (t_in = 0, v_in < 0) is never touched. Far from the limits (pen = 0, over = 0) the law passes unchanged:
-a tick with every joint outside its walls (d >= m), under vel_limit and with vel^2 <= 2*a_b*d (a necessary
-condition for over > 0) returns after the distance check, so the common case costs a few operations.
+a tick with every joint outside its walls (d >= m), under vel_limit and with vel^2 <= 2*a_b*(d - e) (a
+necessary condition for over > 0) returns after the distance check, so the common case costs a few operations.
 
 Self-collision keep-out: the arm folded onto itself (the OMX's wrist and fingers onto its base) is outside
 every joint's own range, so joint walls cannot stop it, and a contact the arm makes with itself at full
@@ -63,13 +71,26 @@ counts on rather than the full torque: the envelope counts on the weakest joint 
 nearly along a joint whose brake moves it little), so it starts braking early, and a joint braked at its full
 torque shoves its neighbours through their own limits by the links' inertia coupling (the worst-chunk test
 showed j4 past its upper limit where the plane meets it, and j2 and j3 past their lower ones when the arm
-swung up from there). Order within a
-tick: over-speed fade, keep-out fade, keep-out spring, damper and braking, then the joint walls and the
-over-speed damper (the compiled tick does the same). The planes push before the joint walls so that the walls
-fade the planes' push as they fade the law's: pushed after them, nothing held a plane's spring and braking
-(which move joints toward their lower limits) back from a joint's limit. A plane whose wall and envelope are
-not reached (d_k >= m and v_k^2 <= 2*a_b,k*d_k) changes nothing, and takes part in the early return like a
-joint.
+swung up from there). The planes push before the joint walls so that the walls fade the planes' push as they
+fade the law's: pushed after them, nothing held a plane's spring and braking (which move joints toward their
+lower limits) back from a joint's limit. A plane whose wall and envelope are not reached (d_k >= m and
+v_k^2 <= 2*a_b,k*d_k) changes nothing, and takes part in the early return like a joint.
+
+Coupled joints (walls.coupled, groups of joints on parallel axes, C_jk = 1 between two of one group): a
+joint's own full torque cannot brake it while a coupled neighbour accelerates at its full torque the other
+way round the chain (the elbow's motor pushes the upper arm back as hard as the shoulder's pushes it
+forward): the worst-chunk test saw the shoulder braked at its current cap and still carried past its lower
+limit while the elbow swung up at its cap. So each joint's braking envelope also fades its group's pushes
+in its braking direction:
+
+    up_j  = over_j * [s_j < 0],  dn_j = over_j * [s_j > 0]       how hard joint j brakes up / down
+    f+_k  = min(sum_j C_jk * up_j, 1),  f-_k = min(sum_j C_jk * dn_j, 1)
+    desired_k -= max(desired_k, 0) * f+_k + min(desired_k, 0) * f-_k
+
+before the joint walls, so a joint's own wall and braking (added after) are never faded.
+
+Order within a tick: over-speed fade, keep-out fade, keep-out spring, damper and braking, the coupled fade,
+then the joint walls and the over-speed damper (the compiled tick does the same).
 """
 
 from __future__ import annotations
@@ -104,6 +125,7 @@ class JointLimiter:
         self.two_a_brake = rows_of(2.0 * w.brake * cfg.array("k_t") * cfg.array("current_limit")
                                    / cfg.array("j_n"))
         self.inv_band = 1.0 / w.brake_band
+        self.reserve = rows_of(np.full(cfg.n, w.reserve))  # the envelope stops this far inside the limit
         self.vel_limit = rows_of(cfg.array("vel_limit"))
         self.vel_damping = cfg.vel_limit_damping
         self.current_limit = rows_of(cfg.array("current_limit"))
@@ -120,6 +142,13 @@ class JointLimiter:
         self.active = np.zeros(shape)  # 1.0 where a wall, the braking envelope or a velocity limit acted
         self.braking = np.zeros(shape)  # `over` of the module docstring: 0..1, how hard the envelope brakes
         self._need = np.zeros(shape, dtype=bool)
+        # coupled groups (walls.coupled): C [J, J], 1 between two joints of one group
+        self.coupling = w.coupling(cfg.joints)
+        self.n_coupled = int(np.count_nonzero(self.coupling))
+        self._cbrake_up = np.zeros(shape)  # how hard each joint brakes upward (away from its lower limit)
+        self._cbrake_dn = np.zeros(shape)
+        self._cfade_up = np.zeros(shape)  # the fade of each joint's upward push its group asks for
+        self._cfade_dn = np.zeros(shape)
         self._engaged = False  # whether the last tick took the full path (active/braking may be non-zero)
         # keep-out planes (module docstring, "Self-collision keep-out"): unit normals N [K, J], offsets [K]
         normals, offsets = cfg.keepout_planes()
@@ -168,7 +197,8 @@ class JointLimiter:
         # (vel^2 > 2*a_b*d is necessary for that): most ticks leave here, at a third of the full cost.
         # (count_nonzero of a bool buffer: numpy's min/max/any reductions allocate on every call.)
         np.multiply(vel, vel, out=tin)
-        np.multiply(self.two_a_brake, d, out=keep)
+        np.subtract(d, self.reserve, out=keep)
+        keep *= self.two_a_brake
         tin -= keep
         np.abs(vel, out=over)
         over -= self.vel_limit
@@ -213,6 +243,8 @@ class JointLimiter:
             # never shove a joint through its limit (pushed after the walls, it did, by a few mrad)
             self._plane_fade(desired)
             self._plane_push(vel, desired)
+        if self.n_coupled:
+            self._coupled_fade(pos, vel, desired)
         # direction s of the nearest limit; depth into its soft wall, and the fraction of the law kept: 1 - r
         np.subtract(pos, self.mid, out=t)
         np.sign(t, out=s)
@@ -222,8 +254,9 @@ class JointLimiter:
         np.multiply(pen, -1.0 / self.margin, out=keep)
         keep += 1.0
         np.maximum(keep, 0.0, out=keep)
-        # braking envelope: over = clip((s*vel - sqrt(2*a_b*max(d, 0))) / band, 0, 1)
-        np.maximum(d, 0.0, out=t)
+        # braking envelope: over = clip((s*vel - sqrt(2*a_b*max(d - reserve, 0))) / band, 0, 1)
+        np.subtract(d, self.reserve, out=t)
+        np.maximum(t, 0.0, out=t)
         t *= self.two_a_brake
         np.sqrt(t, out=t)
         np.multiply(s, vel, out=over)
@@ -234,11 +267,19 @@ class JointLimiter:
         np.copyto(self.braking, over)
         np.subtract(1.0, over, out=t)
         keep *= t
-        # the law's push toward the limit, t_in, and what is kept of it: t_in * keep - t_in
+        # the law's push toward the limit, t_in, saturated at tau_cap where the wall or the envelope acts (a
+        # law's push is unbounded, and a fraction of it was still the full current a few mrad from the limit),
+        # and what is kept of it: sat(t_in) * keep - t_in
         np.multiply(s, desired, out=tin)
         np.maximum(tin, 0.0, out=tin)
-        keep -= 1.0
-        np.multiply(tin, keep, out=t)
+        np.sign(over, out=self._fast)
+        np.maximum(self._fast, self._in_wall, out=self._fast)
+        np.subtract(tin, self.tau_cap, out=t)
+        np.maximum(t, 0.0, out=t)
+        t *= self._fast
+        np.subtract(tin, t, out=t)
+        t *= keep
+        t -= tin
         # wall spring, full braking torque
         pen *= self.wall_kp
         t -= pen
@@ -317,6 +358,38 @@ class JointLimiter:
             t *= brake_k
             t *= over_k
             desired -= t
+
+    def _coupled_fade(self, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray) -> None:
+        """Each joint's braking envelope (`over`, computed as the joint walls below compute it) fades the
+        pushes of its coupled group in its braking direction (module docstring, "Coupled joints")."""
+        s, t, over, d = self._s, self._t, self._over, self._d
+        np.subtract(pos, self.mid, out=t)
+        np.sign(t, out=s)
+        np.subtract(d, self.reserve, out=t)
+        np.maximum(t, 0.0, out=t)
+        t *= self.two_a_brake
+        np.sqrt(t, out=t)
+        np.multiply(s, vel, out=over)
+        over -= t
+        over *= self.inv_band
+        np.maximum(over, 0.0, out=over)
+        np.minimum(over, 1.0, out=over)
+        up, dn, fup, fdn = self._cbrake_up, self._cbrake_dn, self._cfade_up, self._cfade_dn
+        np.negative(s, out=up)  # nearest limit below (s = -1): the brake pushes up
+        np.maximum(up, 0.0, out=up)
+        up *= over
+        np.maximum(s, 0.0, out=dn)
+        dn *= over
+        np.matmul(up, self.coupling, out=fup)
+        np.minimum(fup, 1.0, out=fup)
+        np.matmul(dn, self.coupling, out=fdn)
+        np.minimum(fdn, 1.0, out=fdn)
+        np.maximum(desired, 0.0, out=t)
+        t *= fup
+        desired -= t
+        np.minimum(desired, 0.0, out=t)
+        t *= fdn
+        desired -= t
 
     def clip_current(self, current: np.ndarray) -> np.ndarray:
         np.maximum(current, self._neg_current_limit, out=current)

@@ -1,8 +1,9 @@
 """PairController: one leader/follower pair, from measured positions and currents to current commands.
 
 Each tick runs named phases on both arms at once (row 0 leader, row 1 follower):
-    observe (pseudo-differentiation, plant model, DOB, RFOB) -> mode law (torque reference) -> limits (walls,
-    over-speed) -> currents (reference + compensation, / K_t) -> blend (mode changes) -> current limit.
+    observe (pseudo-differentiation, plant model, DOB, RFOB) -> mode law (torque reference) -> + compensation
+    -> blend (mode changes) -> limits (walls, over-speed, on that whole torque) -> currents (/ K_t) -> current
+    limit.
 
 Mode laws (DESIGN 5), with tau_ref = J_n * acceleration reference and u = Kp*(th_f - th_l) + Kd*(v_f - v_l):
     teleop      leader  J_n/2*u - Kf/2*(tau_l + tau_f);  follower -J_n/2*u - Kf/2*(tau_l + tau_f);  + DOB
@@ -22,7 +23,7 @@ Mode laws (DESIGN 5), with tau_ref = J_n * acceleration reference and u = Kp*(th
     hold        both arms J_n*(Kp_h*(th_entry - th) - Kd_h*v) + DOB, around the pose on entry
     idle        zero current;  estop: damping only, -D*v
 A mode change never steps the current: the difference between the last command and the new law's first command
-decays linearly to zero over blend_s.
+decays linearly to zero over blend_s (in torque, before the walls: a blend never pushes through one).
 """
 
 from __future__ import annotations
@@ -141,7 +142,7 @@ class PairController:
             self.ref_pos[:] = self.obs.pos[FOLLOWER]
             self.ref_vel[:] = 0.0
             np.negative(self.obs.tau_res[FOLLOWER], out=self.ref_tau)
-        self._blend_from[:] = self._out
+        np.multiply(self._out, self.k_t, out=self._blend_from)  # the last command, as a torque
         self._blend_pending = self.ticks > 0
         self.mode = mode
         self.position_only = position_only
@@ -183,14 +184,20 @@ class PairController:
         obs.update_torque(cur, self.model.total, dt, self.model.momentum)
 
         out = self._out
-        if self.mode == "idle":
+        idle = self.mode == "idle"
+        if idle:
             np.multiply(out, 0.0, out=out)
         else:
             self._law()
-            self.limiter.enforce(obs.pos, obs.vel, self.tau_ref, dt)
             np.add(self.tau_ref, self._comp, out=out)
-            np.divide(out, self.k_t, out=out)
         self._blend(dt)
+        if not idle:
+            # the walls act on everything the motors will be asked for: the law, its compensation (a lagging
+            # DOB estimate that pushes toward a limit must fade with the law, or it eats the braking) and a
+            # mode change's blend from the last command (which would carry a push through a wall for
+            # blend_s); limits.py
+            self.limiter.enforce(obs.pos, obs.vel, out, dt)
+        np.divide(out, self.k_t, out=out)
         self.limiter.clip_current(out)
         self.ticks += 1
         return rv["out"]
