@@ -64,11 +64,6 @@ def accepted(pos: np.ndarray) -> np.ndarray:
     return pos
 
 
-# Open finding (issue 12, stop 20): in about one run in four, the patterns that swing or jump from the lower
-# corner (swing, pos_only_jump, with their rows moved out of the keep-out) carry j2 or j3 a few counts past
-# its lower limit; the arm never crosses the keep-out plane or touches itself. Until the joint walls' braking
-# owns that case, the test allows eight encoder counts past a limit and prints every excursion it saw.
-PAST_LIMIT_ALLOWED = 8 * xm430.RAD_PER_COUNT
 
 
 class Link:
@@ -251,7 +246,7 @@ def test_worst_valid_chunks_keep_the_follower_within_its_limits(link) -> None:  
               f"{np.round(excursion, 4)}), past the keep-out {past_plane:+.4f} rad, link clearance "
               f"{clearance * 1e3:+.1f} mm, peak |i_cmd| / cap {report[pattern][1]:.3f}, keep-out could "
               f"act at {engaged} of {len(pos)} samples")
-        assert np.all(excursion <= PAST_LIMIT_ALLOWED), f"{pattern}: past a limit by {np.round(excursion, 4)}"
+        assert np.all(excursion <= 0.0), f"{pattern}: past a limit by {np.round(excursion, 4)}"
         assert past_plane <= 0.0, f"{pattern}: {past_plane:.4f} rad past the keep-out plane"
         assert clearance > 0.0, f"{pattern}: the arm's links touched ({clearance * 1e3:+.1f} mm)"
         assert np.all(np.abs(cur) <= CURRENT_LIMIT + QUANTUM), f"{pattern}: current over the cap"
