@@ -13,6 +13,8 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+from common.dxl_crc import crc16 as _crc16
+
 HEADER = b"\xff\xff\xfd\x00"
 BROADCAST_ID = 0xFE
 MAX_ID = 0xFC
@@ -51,27 +53,10 @@ ERROR_NAMES = {ERR_RESULT_FAIL: "result_fail", ERR_INSTRUCTION: "instruction", E
                ERR_ACCESS: "access"}
 
 
-def _make_crc_table() -> tuple[int, ...]:
-    # Table-driven MSB-first CRC: entry i is the CRC of the byte i shifted through the polynomial 8 times.
-    table = []
-    for i in range(256):
-        c = i << 8
-        for _ in range(8):
-            c = ((c << 1) ^ 0x8005) if c & 0x8000 else (c << 1)
-        table.append(c & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE = _make_crc_table()
-
-
 def crc16(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
     """CRC-16/BUYPASS (poly 0x8005, init 0), the checksum of DYNAMIXEL Protocol 2.0. Pass `crc` to
-    continue."""
-    table = _CRC_TABLE
-    for b in data:
-        crc = ((crc << 8) ^ table[((crc >> 8) ^ b) & 0xFF]) & 0xFFFF
-    return crc
+    continue (common.dxl_crc: one C call where it was built)."""
+    return _crc16(data, -1, crc)
 
 
 def stuff(body: bytes | bytearray) -> bytes:
@@ -114,7 +99,7 @@ def frame(dxl_id: int, inst: int, params: bytes | bytearray = b"", *, stuffing: 
     length = len(body) + 2
     head = HEADER + bytes([dxl_id, length & 0xFF, length >> 8])
     pkt = head + body
-    crc = crc16(pkt)
+    crc = _crc16(pkt)
     return pkt + bytes([crc & 0xFF, crc >> 8])
 
 
@@ -177,6 +162,6 @@ class PacketReader:
                 return
             pkt = bytes(buf[:total])
             del buf[:total]
-            crc_ok = crc16(pkt[:-2]) == (pkt[-2] | (pkt[-1] << 8))
+            crc_ok = _crc16(pkt, total - 2) == (pkt[-2] | (pkt[-1] << 8))
             body = unstuff(pkt[7:-2])
             yield Packet(pkt[4], body[0] if body else 0, body[1:], crc_ok, total)

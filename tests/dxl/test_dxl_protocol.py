@@ -4,9 +4,11 @@ stuffing."""
 from __future__ import annotations
 
 import dynamixel_sdk as sdk
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from common import dxl_crc
 from sim.dynamixel import protocol as P
 
 _SDK = sdk.PacketHandler(2.0)
@@ -20,6 +22,36 @@ def test_ping_packet_matches_the_e_manual_example() -> None:
 @given(st.binary(max_size=300))
 def test_crc_equals_the_sdk_crc(data: bytes) -> None:
     assert P.crc16(data) == _SDK.updateCRC(0, list(data), len(data))
+
+
+@given(st.binary(max_size=300), st.integers(-1, 300), st.integers(0, 0xFFFF))
+def test_compiled_and_python_crc_agree_on_prefixes_and_continuations(data: bytes, n: int, start: int) -> None:
+    """common.dxl_crc's C path (where built) and its Python reference: the same CRC of data[:n] from any start
+    value, for bytes, bytearray and memoryview alike; a continued CRC equals the CRC of the joined data."""
+    n = min(n, len(data))
+    want = dxl_crc.crc16_py(data, n, start)
+    for buf in (data, bytearray(data), memoryview(data)):
+        assert dxl_crc.crc16(buf, n, start) == want
+    cut = len(data) // 2
+    assert dxl_crc.crc16(data[cut:], -1, dxl_crc.crc16(data[:cut])) == dxl_crc.crc16(data)
+
+
+def test_crc_refuses_a_length_beyond_the_data_and_a_start_beyond_16_bits() -> None:
+    for crc in (dxl_crc.crc16, dxl_crc.crc16_py):
+        with pytest.raises(ValueError, match="beyond"):
+            crc(b"abc", 4)
+        with pytest.raises(ValueError, match="16-bit"):
+            crc(b"abc", -1, 0x10000)
+
+
+def test_the_crc_is_compiled_where_the_extension_was_built() -> None:
+    """The install builds common._dxlcrc wherever a C compiler is there (pyproject ext-modules); this
+    machine's has one, so a silently missing build would show here."""
+    import importlib.util
+
+    if importlib.util.find_spec("common._dxlcrc") is None:
+        pytest.skip("common._dxlcrc not built on this install (no C compiler): the Python CRC runs")
+    assert dxl_crc.COMPILED
 
 
 @given(st.lists(st.sampled_from([0x00, 0xFD, 0xFF, 0x55]), max_size=40))

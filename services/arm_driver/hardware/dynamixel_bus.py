@@ -38,6 +38,7 @@ import dynamixel_sdk as sdk
 import numpy as np
 
 from common import xm430
+from common.dxl_crc import crc16  # one C call per packet where it was built (the SDK's loops in Python)
 from common.motor_bus import BusFault, OperatingMode
 
 from .calibration import DxlCalibration
@@ -62,30 +63,6 @@ _PORT_ERRORS = (OSError, ValueError, termios.error)
 _HEADER = b"\xff\xff\xfd"
 _INST_FAST_SYNC_READ = 0x8A
 _INST_SYNC_WRITE = 0x83
-
-
-def _crc_table() -> tuple[int, ...]:
-    # DYNAMIXEL Protocol 2.0 CRC-16 (polynomial 0x8005, no reflection, initial value 0): the SDK's table,
-    # computed instead of copied.
-    table = []
-    for i in range(256):
-        crc = i << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x8005) if crc & 0x8000 else crc << 1
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
-
-
-def crc16(data: bytes | bytearray | memoryview, n: int) -> int:
-    """CRC of the first n bytes. The SDK's updateCRC rebuilds its 256-entry table on every call; this one
-    is made once."""
-    t, crc = _CRC_TABLE, 0
-    for i in range(n):
-        crc = ((crc << 8) & 0xFFFF) ^ t[((crc >> 8) ^ data[i]) & 0xFF]
-    return crc
 
 
 def _packet(dxl_id: int, inst: int, params: bytes) -> bytearray:
