@@ -8,6 +8,7 @@ are from the ROBOTIS e-manual page for the XM430-W350.
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 
 from common import xm430
@@ -98,6 +99,36 @@ BY_NAME: dict[str, Register] = {r.name: r for r in REGISTERS}
 # address -> register starting there; used to check that a write covers whole registers only
 BY_ADDRESS: dict[int, Register] = {r.address: r for r in REGISTERS}
 
+# name -> (unpack_from, pack_into, address, width mask): get/set run on every register access of the firmware
+# loop (several per motor per physics step), so each is one struct call on the memory, not a slice and an int.
+_FORMATS = {1: "B", 2: "H", 4: "I"}
+
+
+def _code(r: Register) -> str:
+    return _FORMATS[r.size].lower() if r.signed else _FORMATS[r.size]
+
+
+_CODEC = {r.name: (struct.Struct("<" + _code(r)).unpack_from, struct.Struct("<" + _FORMATS[r.size]).pack_into,
+                   r.address, (1 << (8 * r.size)) - 1) for r in REGISTERS}
+
+
+
+def _whole_table() -> tuple[struct.Struct, dict[str, int]]:
+    """One struct over the whole table (every register at its address, the gaps as pad bytes) and each
+    register's index in what it unpacks: the firmware loop reads its inputs in one call (values())."""
+    fmt, pos, index = "<", 0, {}
+    for r in sorted(REGISTERS, key=lambda r: r.address):
+        assert r.address >= pos, f"{r.name} overlaps the register before it"
+        if r.address > pos:
+            fmt += f"{r.address - pos}x"
+        fmt += _code(r)
+        index[r.name] = len(index)
+        pos = r.address + r.size
+    return struct.Struct(fmt), index
+
+
+_TABLE_STRUCT, VALUE_INDEX = _whole_table()
+
 # Goals whose range the firmware checks against another register (a Data Limit error when exceeded).
 _LIMITED_BY = {"Goal_Current": "Current_Limit", "Goal_Velocity": "Velocity_Limit", "Goal_PWM": "PWM_Limit"}
 
@@ -135,14 +166,17 @@ class ControlTableMemory:
                 self.set(r.name, r.default)
 
     def get(self, name: str) -> int:
-        r = BY_NAME[name]
-        return int.from_bytes(self.mem[r.address:r.address + r.size], "little", signed=r.signed)
+        unpack, _, address, _ = _CODEC[name]
+        return unpack(self.mem, address)[0]
 
     def set(self, name: str, value: int) -> None:
         """Internal (firmware-side) store: no access checks; wraps to the register width."""
-        r = BY_NAME[name]
-        value &= (1 << (8 * r.size)) - 1
-        self.mem[r.address:r.address + r.size] = value.to_bytes(r.size, "little")
+        _, pack, address, mask = _CODEC[name]
+        pack(self.mem, address, value & mask)
+
+    def values(self) -> tuple[int, ...]:
+        """Every register's value, at its index in VALUE_INDEX (one struct call for the firmware loop)."""
+        return _TABLE_STRUCT.unpack_from(self.mem)
 
     def read(self, address: int, length: int) -> bytes:
         if length < 1 or address < 0 or address + length > TABLE_SIZE:
@@ -154,7 +188,6 @@ class ControlTableMemory:
         end = address + len(data)
         if not data or address < 0 or end > TABLE_SIZE:
             raise WriteRefused(P.ERR_ACCESS, f"write {address}+{len(data)} outside the table")
-        torque_on = self.get("Torque_Enable") == 1
         out: list[tuple[Register, int]] = []
         a = address
         while a < end:
@@ -165,7 +198,7 @@ class ControlTableMemory:
                 raise WriteRefused(P.ERR_DATA_LENGTH, f"{r.name} needs {r.size} bytes")
             if not r.writable:
                 raise WriteRefused(P.ERR_ACCESS, f"{r.name} is read-only")
-            if r.address < EEPROM_END and torque_on:
+            if r.address < EEPROM_END and self.get("Torque_Enable") == 1:
                 raise WriteRefused(P.ERR_ACCESS, f"{r.name} is EEPROM and torque is on")
             value = int.from_bytes(data[a - address:a - address + r.size], "little", signed=r.signed)
             if r.allowed is not None and value not in r.allowed:

@@ -33,15 +33,23 @@ from common import xm430
 from sim.motor_model import FirmwareGains
 
 from . import protocol as P
-from .control_table import BY_NAME, ControlTableMemory, WriteRefused
+from .control_table import BY_NAME, VALUE_INDEX, ControlTableMemory, WriteRefused
 from .motor import LoadParams, MotorModel
 
 log = logging.getLogger("biact.dxl_emulator")
 
 _TCGETS2 = 0x802C542A  # Linux termios2 read; c_ispeed/c_ospeed sit at byte 36/40 (x86-64, aarch64)
+_OSPEED = struct.Struct("I")
 _BAUD_VALUE = {bps: value for value, bps in xm430.BAUD_RATES.items()}
 _PHYSICS_DT = 1e-3
 _INTER_BYTE_TIMEOUT_S = 0.02
+# where the firmware loop's inputs sit in ControlTableMemory.values()
+(_DRIVE_MODE, _OPERATING_MODE, _TORQUE_ENABLE, _CURRENT_LIMIT, _GOAL_CURRENT, _GOAL_PWM, _GOAL_VELOCITY,
+ _GOAL_POSITION, _HOMING_OFFSET, _POSITION_P, _POSITION_I, _POSITION_D, _VELOCITY_P, _VELOCITY_I,
+ _MOVING_THRESHOLD) = (VALUE_INDEX[name] for name in (
+    "Drive_Mode", "Operating_Mode", "Torque_Enable", "Current_Limit", "Goal_Current", "Goal_PWM",
+    "Goal_Velocity", "Goal_Position", "Homing_Offset", "Position_P_Gain", "Position_I_Gain",
+    "Position_D_Gain", "Velocity_P_Gain", "Velocity_I_Gain", "Moving_Threshold"))
 
 
 class EmulatedMotor:
@@ -56,6 +64,8 @@ class EmulatedMotor:
         self.corrupt_replies = 0  # ... or garbles the CRC of its next N replies
         self.stale_before = 0  # ... or sends a late status of an earlier write before its next N replies
         self.pending_write: tuple[int, bytes] | None = None  # REG_WRITE waiting for ACTION
+        self._gain_regs: tuple[int, ...] = ()
+        self._gains = FirmwareGains()
 
     @property
     def dxl_id(self) -> int:
@@ -73,33 +83,39 @@ class EmulatedMotor:
 
     def advance(self, dt: float) -> None:
         """Run the firmware loops and the model for dt seconds, in steps of at most 1 ms."""
-        t = self.table
-        s = self._sign()
-        mode = t.get("Operating_Mode")
-        torque_on = t.get("Torque_Enable") == 1
-        limit = t.get("Current_Limit") * xm430.AMP_PER_LSB
-        goal_current = s * t.get("Goal_Current") * xm430.AMP_PER_LSB
-        goal_pwm = s * t.get("Goal_PWM")
-        goal_velocity = s * t.get("Goal_Velocity") * xm430.RAD_S_PER_LSB
-        goal_position = s * (t.get("Goal_Position") - t.get("Homing_Offset") - xm430.POSITION_CENTER) \
+        v = self.table.values()  # the firmware's inputs in one read of its RAM, not a get() each
+        s = -1 if v[_DRIVE_MODE] & 1 else 1
+        mode = v[_OPERATING_MODE]
+        torque_on = v[_TORQUE_ENABLE] == 1
+        limit = v[_CURRENT_LIMIT] * xm430.AMP_PER_LSB
+        goal_current = s * v[_GOAL_CURRENT] * xm430.AMP_PER_LSB
+        goal_pwm = s * v[_GOAL_PWM]
+        goal_velocity = s * v[_GOAL_VELOCITY] * xm430.RAD_S_PER_LSB
+        goal_position = s * (v[_GOAL_POSITION] - v[_HOMING_OFFSET] - xm430.POSITION_CENTER) \
             * xm430.RAD_PER_COUNT
-        gains = FirmwareGains(t.get("Position_P_Gain"), t.get("Position_I_Gain"), t.get("Position_D_Gain"),
-                              t.get("Velocity_P_Gain"), t.get("Velocity_I_Gain"))
+        regs = (v[_POSITION_P], v[_POSITION_I], v[_POSITION_D], v[_VELOCITY_P], v[_VELOCITY_I])
+        if regs != self._gain_regs:  # the host rarely writes the gain registers: one object per change
+            self._gain_regs, self._gains = regs, FirmwareGains(*regs)
+        gains = self._gains
         n = max(1, int(dt / _PHYSICS_DT + 0.999))
         h = dt / n
         m = self.model
         for _ in range(n):
             m.step(h, m.demand(mode, torque_on, goal_current, goal_velocity, goal_position, limit, gains, h,
                                goal_pwm))
-        self.refresh_present()
+        self._store_present(s, v[_HOMING_OFFSET], v[_MOVING_THRESHOLD])
 
     def refresh_present(self) -> None:
-        t, m, s = self.table, self.model, self._sign()
+        t = self.table
+        self._store_present(self._sign(), t.get("Homing_Offset"), t.get("Moving_Threshold"))
+
+    def _store_present(self, s: int, homing_offset: int, moving_threshold: int) -> None:
+        t, m = self.table, self.model
         t.set("Present_Current", round(s * m.current / xm430.AMP_PER_LSB))
         t.set("Present_Velocity", round(s * m.omega / xm430.RAD_S_PER_LSB))
-        counts = round(xm430.POSITION_CENTER + s * m.theta / xm430.RAD_PER_COUNT) + t.get("Homing_Offset")
+        counts = round(xm430.POSITION_CENTER + s * m.theta / xm430.RAD_PER_COUNT) + homing_offset
         t.set("Present_Position", counts)
-        t.set("Moving", 1 if abs(m.omega) > t.get("Moving_Threshold") * xm430.RAD_S_PER_LSB else 0)
+        t.set("Moving", 1 if abs(m.omega) > moving_threshold * xm430.RAD_S_PER_LSB else 0)
 
     def write(self, address: int, data: bytes) -> int:
         """A host write through the firmware's checks; returns the status error number (0 = stored)."""
@@ -159,6 +175,7 @@ class DxlEmulator:
         self._bus_free = 0.0
         self._default_baud = baud
         self.spin_s = spin_s
+        self._termios2 = array.array("B", bytes(64))  # read in place by every packet's baud check
 
     # ---- lifecycle ----
     def start(self) -> DxlEmulator:
@@ -254,12 +271,12 @@ class DxlEmulator:
 
     # ---- the serving loop ----
     def _tty_baud(self) -> int | None:
-        buf = array.array("B", bytes(64))
+        buf = self._termios2
         try:
-            fcntl.ioctl(self._master, _TCGETS2, buf)
+            fcntl.ioctl(self._master, _TCGETS2, buf, True)
         except OSError:
             return None
-        return struct.unpack_from("I", buf, 40)[0]
+        return _OSPEED.unpack_from(buf, 40)[0]
 
     def _advance(self, now: float, *, whole_steps: bool = False) -> None:
         """Motor physics up to `now`. whole_steps (per packet): only once a full physics step (1 ms) is due,
@@ -338,8 +355,11 @@ class DxlEmulator:
 
     # ---- instruction handling (called with the lock held) ----
     def _listening(self, baud: int | None) -> list[EmulatedMotor]:
+        if baud is None:
+            return [m for m in self.motors.values() if not m.silent and not m.drop_packets]
+        value = _BAUD_VALUE.get(baud)  # a motor listens at the rate its Baud_Rate register names
         return [m for m in self.motors.values() if not m.silent and not m.drop_packets
-                and (baud is None or m.baud == baud)]
+                and m.table.get("Baud_Rate") == value]
 
     def _handle(self, pkt: P.Packet, baud: int | None) -> list[tuple[EmulatedMotor, bytes]]:
         st = self.stats
@@ -368,7 +388,7 @@ class DxlEmulator:
             return [(m, P.status(m.dxl_id, m.error_byte(P.ERR_CRC))) for m in listening
                     if m.dxl_id == pkt.dxl_id]
         if pkt.inst in (P.SYNC_READ, P.FAST_SYNC_READ):
-            return self._sync_read(pkt, baud)
+            return self._sync_read(pkt, listening)
         if pkt.inst == P.SYNC_WRITE:
             self._sync_write(pkt, listening)
             return []
@@ -446,14 +466,14 @@ class DxlEmulator:
         m.pending_write = None
         m.refresh_present()
 
-    def _sync_read(self, pkt: P.Packet, baud: int | None) -> list[tuple[EmulatedMotor, bytes]]:
+    def _sync_read(self, pkt: P.Packet, listening: list[EmulatedMotor]) -> list[tuple[EmulatedMotor, bytes]]:
         fast = pkt.inst == P.FAST_SYNC_READ
         if pkt.dxl_id != P.BROADCAST_ID or len(pkt.params) < 5 or (fast and not self.fast_sync_read):
             self.stats.ignored += 1
             return []
         address, length = struct.unpack_from("<HH", pkt.params)
         wanted = list(pkt.params[4:])
-        by_id = {m.dxl_id: m for m in self._listening(baud)}
+        by_id = {m.dxl_id: m for m in listening}
         if not fast:
             # each motor answers after the one listed before it; a missing motor breaks the chain there
             replies = []
@@ -473,6 +493,7 @@ class DxlEmulator:
         out = bytearray(P.HEADER + bytes([P.BROADCAST_ID, total_len & 0xFF, total_len >> 8, P.STATUS]))
         first: EmulatedMotor | None = None
         garbled = False
+        crc = P.crc16(out)  # carried along: each motor's CRC covers only what it adds to the one before
         for i in wanted:
             m = by_id.get(i)
             if m is None:
@@ -485,9 +506,11 @@ class DxlEmulator:
                 data, err = m.table.read(address, length), 0
             except WriteRefused as e:
                 data, err = bytes(length), e.error
-            out += bytes([m.error_byte(err), i]) + data
-            crc = P.crc16(out)
-            out += bytes([crc & 0xFF, crc >> 8])
+            seg = bytes((m.error_byte(err), i)) + data
+            crc = P.crc16(seg, crc)
+            tail = bytes((crc & 0xFF, crc >> 8))
+            out += seg + tail
+            crc = P.crc16(tail, crc)
         if first is None:
             return []
         if garbled:
