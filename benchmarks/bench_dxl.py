@@ -74,6 +74,7 @@ def _measure(port: str, n: int, baud: int, fast: bool, cycles: int, emu) -> dict
         emu.call("reset_stats")
         dts = np.empty(cycles)
         clock = time.perf_counter
+        emu_cpu0 = emu.cpu_s()
         cpu0 = time.process_time()
         for k in range(cycles):
             t0 = clock()
@@ -81,12 +82,13 @@ def _measure(port: str, n: int, baud: int, fast: bool, cycles: int, emu) -> dict
             bus.write_current(zero)
             dts[k] = clock() - t0
         cpu = (time.process_time() - cpu0) / cycles
+        emu_cpu = (emu.cpu_s() - emu_cpu0) / cycles
         st = emu.stats()
         retries = bus.stats["retries"]
     return {"median": float(np.median(dts)), "p10": float(np.percentile(dts, 10)),
             "over_1ms": int((dts > 1e-3).sum()), "emu_busy": st["busy_s"] / cycles,
             "emu_wire": st["wire_s"] / cycles, "bytes": (st["bytes_in"] + st["bytes_out"]) / cycles,
-            "retries": retries, "cpu": cpu}
+            "retries": retries, "cpu": cpu, "emu_cpu": emu_cpu}
 
 
 def _drain(driver) -> None:  # noqa: ANN001
@@ -166,6 +168,7 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
         per_round = max(1, cycles // rounds)
         times = {c[0]: [] for c in configs}
         cpu = dict.fromkeys(times, 0.0)
+        emu_cpu = dict.fromkeys(times, 0.0)
         clock = time.perf_counter
         for _label, on, call in configs:  # warm up every path
             lean(on)
@@ -174,12 +177,14 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
         for _ in range(rounds):
             for label, on, call in configs:
                 lean(on)
+                e0 = sum(e.cpu_s() for e in emus)
                 c0 = time.process_time()
                 for _ in range(per_round):
                     t0 = clock()
                     call()
                     times[label].append(clock() - t0)
                 cpu[label] += time.process_time() - c0
+                emu_cpu[label] += sum(e.cpu_s() for e in emus) - e0
         faults = bus_faults[0] + sum(p.counters["bus_faults"] for p in pairs)
         retries = sum(b.stats["retries"] for b in buses)
         readers["concurrent"].close()
@@ -196,10 +201,11 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
         t = np.array(times[label])
         med = float(np.median(t))
         rows.append([label, f"{med * 1e3:.3f}", f"{np.percentile(t, 10) * 1e3:.3f}",
-                     f"{cpu[label] / len(t) * 1e3:.3f}", f"{base / med:.2f}x", int((t > 1e-3).sum()),
+                     f"{cpu[label] / len(t) * 1e3:.3f}", f"{emu_cpu[label] / len(t) * 1e3:.3f}",
+                     f"{base / med:.2f}x", int((t > 1e-3).sum()),
                      "yes" if med <= 1e-3 else "no"])
     rows.append([f"(wire time of {n_buses} buses back to back: {wire_ms:.3f} ms; one bus alone "
-                 f"{wire_ms / n_buses:.3f} ms; bus faults {faults}, retries {retries})", *[""] * 6])
+                 f"{wire_ms / n_buses:.3f} ms; bus faults {faults}, retries {retries})", *[""] * 7])
     return rows
 
 
@@ -224,22 +230,25 @@ def run(args: argparse.Namespace) -> int:
                     m = _measure(emu.port, n, baud, fast, args.cycles, emu)
                 except BusFault as exc:  # the emulator missed its replies (a busy host): say so, go on
                     rows.append([f"{n} motors", f"{baud / 1e6:g}M", "fast" if fast else "plain", wb,
-                                 f"{wb * 10 / baud * 1e3:.3f}", "", f"bus fault: {str(exc)[:60]}", *[""] * 6])
+                                 f"{wb * 10 / baud * 1e3:.3f}", "", f"bus fault: {str(exc)[:60]}", *[""] * 7])
                     continue
                 wire_ms = wb * 10 / baud * 1e3
                 med_ms = m["median"] * 1e3
                 rows.append([
                     f"{n} motors", f"{baud / 1e6:g}M", "fast" if fast else "plain", wb, f"{wire_ms:.3f}",
                     f"{m['emu_wire'] * 1e3:.3f}", f"{med_ms:.3f}", f"{med_ms - wire_ms:.3f}",
-                    f"{m['cpu'] * 1e3:.3f}", f"{m['emu_busy'] * 1e3:.3f}", m["over_1ms"], m["retries"],
+                    f"{m['cpu'] * 1e3:.3f}", f"{m['emu_busy'] * 1e3:.3f}", f"{m['emu_cpu'] * 1e3:.3f}",
+                    m["over_1ms"], m["retries"],
                     "yes" if wire_ms <= 0.6 and med_ms < 1.0 else ("bus yes" if wire_ms <= 0.6 else "no")])
     print_table(
         "DYNAMIXEL read+write cycle (ms; median of measured cycles; 'wire' = bytes x 10 / baud)",
         ["config", "baud", "read", "B/cycle", "wire calc", "wire emu", "measured", "overhead", "host CPU",
-         "emu python", ">1ms", "retries", "1 kHz fits"], rows)
+         "emu python", "emu CPU", ">1ms", "retries", "1 kHz fits"], rows)
     print("overhead = measured - wire calc: host Python + dynamixel-sdk + pty hops + scheduling. host CPU = "
           "process CPU time per\ncycle of the bus side (the Python cost proper). The emulator's own Python "
-          "('emu python') runs inside the\nmodelled wire time. Target (DESIGN.md 10): wire calc "
+          "('emu python': decoding and answering\npackets) runs inside the modelled wire time; 'emu CPU' is "
+          "its whole process's CPU time per cycle (serving loop,\nsyscalls, physics), which a real bus's "
+          "motors do not take from the host. Target (DESIGN.md 10): wire calc "
           "<= 0.6 ms for 7 motors at 4 Mbps.\nThis VM is shared and freezes; quote medians.", flush=True)
     if args.rig_buses > 0:
         rows = rig_rows(args.rig_buses, args.rig_cycles, not args.no_wire_model)
@@ -248,8 +257,8 @@ def run(args: argparse.Namespace) -> int:
             "at 4 Mbps, "
             f"{args.rig_cycles} cycles per row in 10 interleaved rounds (ms; target: read + write of all "
             "within 1 ms)",
-            ["cycle", "median", "p10", "host CPU", "vs SDK seq.", ">1ms", "1 kHz fits"], rows)
-        print("host CPU = this process's CPU time per cycle (all its threads). The emulators (one process "
-              "each) share this VM's\ncores with it; on a robot PC the motors cost no CPU. Compare rows "
-              "within this run.", flush=True)
+            ["cycle", "median", "p10", "host CPU", "emus CPU", "vs SDK seq.", ">1ms", "1 kHz fits"], rows)
+        print("host CPU = this process's CPU time per cycle (all its threads); emus CPU = the emulators' "
+              "processes together, per\ncycle. They share this VM's cores with the host under test; on a "
+              "robot PC the motors cost no CPU. Compare rows\nwithin this run.", flush=True)
     return 0

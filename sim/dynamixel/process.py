@@ -1,11 +1,13 @@
 """Run a DxlEmulator in a child process, so its Python work does not share the GIL with the bus under test
-(the benchmark), and talk to it through a pipe: `emu.call("register", 3, "Torque_Enable")`, `emu.stats()`."""
+(the benchmark), and talk to it through a pipe: `emu.call("register", 3, "Torque_Enable")`, `emu.stats()`,
+`emu.cpu_s()`."""
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
 import multiprocessing as mp
+import time
 from collections.abc import Iterable
 from multiprocessing.connection import Connection
 from typing import Any
@@ -25,6 +27,8 @@ def _child(conn: Connection, ids: list[int], kwargs: dict[str, Any]) -> None:
             try:
                 if name == "stats":
                     conn.send(("ok", dataclasses.asdict(emu.stats)))
+                elif name == "cpu_s":  # this process's CPU time (all threads): what the emulator costs a host
+                    conn.send(("ok", time.process_time()))
                 else:
                     conn.send(("ok", getattr(emu, name)(*args)))
             except Exception as e:  # report, keep serving
@@ -59,6 +63,10 @@ class EmulatorProcess:
 
     def stats(self) -> dict[str, Any]:
         return self.call("stats")
+
+    def cpu_s(self) -> float:
+        """CPU seconds the emulator's process has used so far (its serving thread and everything else)."""
+        return self.call("cpu_s")
 
     def close(self) -> None:
         if self._proc.is_alive():
