@@ -128,6 +128,11 @@ def _whole_table() -> tuple[struct.Struct, dict[str, int]]:
 
 
 _TABLE_STRUCT, VALUE_INDEX = _whole_table()
+# Present_Current, Present_Velocity and Present_Position lie back to back: one struct stores all three
+_PRESENT = struct.Struct("<HII")
+_PRESENT_AT, _MOVING_AT = BY_NAME["Present_Current"].address, BY_NAME["Moving"].address
+assert BY_NAME["Present_Velocity"].address == _PRESENT_AT + 2
+assert BY_NAME["Present_Position"].address == _PRESENT_AT + 6
 
 # Goals whose range the firmware checks against another register (a Data Limit error when exceeded).
 _LIMITED_BY = {"Goal_Current": "Current_Limit", "Goal_Velocity": "Velocity_Limit", "Goal_PWM": "PWM_Limit"}
@@ -173,6 +178,13 @@ class ControlTableMemory:
         """Internal (firmware-side) store: no access checks; wraps to the register width."""
         _, pack, address, mask = _CODEC[name]
         pack(self.mem, address, value & mask)
+
+    def store_present(self, current: int, velocity: int, position: int, moving: int) -> None:
+        """The firmware's sampled state (Present_Current, _Velocity, _Position and Moving) in one store;
+        like set(), each value wraps to its register's width."""
+        _PRESENT.pack_into(self.mem, _PRESENT_AT, current & 0xFFFF, velocity & 0xFFFFFFFF,
+                           position & 0xFFFFFFFF)
+        self.mem[_MOVING_AT] = moving & 0xFF
 
     def values(self) -> tuple[int, ...]:
         """Every register's value, at its index in VALUE_INDEX (one struct call for the firmware loop)."""

@@ -110,12 +110,11 @@ class EmulatedMotor:
         self._store_present(self._sign(), t.get("Homing_Offset"), t.get("Moving_Threshold"))
 
     def _store_present(self, s: int, homing_offset: int, moving_threshold: int) -> None:
-        t, m = self.table, self.model
-        t.set("Present_Current", round(s * m.current / xm430.AMP_PER_LSB))
-        t.set("Present_Velocity", round(s * m.omega / xm430.RAD_S_PER_LSB))
+        m = self.model
         counts = round(xm430.POSITION_CENTER + s * m.theta / xm430.RAD_PER_COUNT) + homing_offset
-        t.set("Present_Position", counts)
-        t.set("Moving", 1 if abs(m.omega) > moving_threshold * xm430.RAD_S_PER_LSB else 0)
+        self.table.store_present(round(s * m.current / xm430.AMP_PER_LSB),
+                                 round(s * m.omega / xm430.RAD_S_PER_LSB), counts,
+                                 1 if abs(m.omega) > moving_threshold * xm430.RAD_S_PER_LSB else 0)
 
     def write(self, address: int, data: bytes) -> int:
         """A host write through the firmware's checks; returns the status error number (0 = stored)."""

@@ -30,6 +30,7 @@ from sim.motor_model import (
 )
 
 _POSITION_MODES = (OperatingMode.POSITION, OperatingMode.EXTENDED_POSITION)
+_CURRENT = int(OperatingMode.CURRENT)  # a plain int: compared every physics step
 
 
 @dataclass(slots=True)
@@ -57,7 +58,9 @@ class MotorModel:
         self._gains: LoopGains | None = None
 
     def _loop_gains(self, registers: FirmwareGains) -> LoopGains:
-        if registers != self._gains_key:  # the host rarely writes the gain registers: convert once per change
+        # the host rarely writes the gain registers: convert once per change (the emulator passes the same
+        # object until then, so identity settles it without comparing fields)
+        if registers is not self._gains_key and registers != self._gains_key:
             self._gains_key, self._gains = registers, self.p.motor.loop_gains(registers)
         assert self._gains is not None
         return self._gains
@@ -71,10 +74,10 @@ class MotorModel:
             self._pos_integral = self._vel_integral = 0.0
             return 0.0
         m = self.p.motor
-        g = self._loop_gains(registers)
-        if mode == OperatingMode.CURRENT:
+        if mode == _CURRENT:  # no firmware loop but the current loop's
             target = max(-current_limit, min(current_limit, goal_current))
             return voltage_limit_scalar(target, self.omega, m)
+        g = self._loop_gains(registers)
         if mode == OperatingMode.CURRENT_BASED_POSITION:
             err = goal_position - self.theta
             self._pos_integral += err * dt
