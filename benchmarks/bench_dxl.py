@@ -14,8 +14,10 @@ Then a robot PC's whole rig (`--rig-buses 4`, 0 skips it): two ALPHA-α pairs (7
 emulated buses at 4 Mbps with wire timing, each emulator in its own process, through the arm driver's own
 bus reader (services.arm_driver.bus_io) and its own tick (ArmDriver.step: read all four -> controllers ->
 write all four -> state blocks). Side by side, in interleaved rounds so the shared VM's load falls on every
-row alike: the four reads in sequence with the SDK's packet code, in sequence on the bus's lean path, and
-concurrently (one thread per port); then the full driver tick in sequence and concurrently. The target
+row alike: the four reads in sequence with the SDK's packet code, in sequence on the bus's lean path,
+concurrently (one thread per port) and multiplexed (every request out, the replies awaited in one select() on
+the loop thread: the driver's default on hardware); then the full driver tick in sequence, concurrently and
+multiplexed. The target
 (issue 16): read + write of all four within 1 ms. On a 2-vCPU VM the four emulators' Python shares the two
 cores with the host, which no robot PC's motors do: the rows beside each other are the comparison.
 """
@@ -134,7 +136,7 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
         driver = ArmDriver("bench", pairs, out, bus_io="sequential")
         for p in pairs:
             driver.set_mode(p, "teleop", reason="bench")
-        readers = {how: BusReader(pairs, how) for how in ("sequential", "concurrent")}
+        readers = {how: BusReader(pairs, how) for how in ("sequential", "multiplexed", "concurrent")}
         zero = np.zeros(n)
 
         bus_faults = [0]
@@ -160,9 +162,13 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
         configs = [  # (label, lean path, call)
             (f"{n_buses} buses read in sequence, SDK packets", False, lambda: bus_cycle("sequential")),
             (f"{n_buses} buses read in sequence, lean path", True, lambda: bus_cycle("sequential")),
-            (f"{n_buses} buses read concurrently, lean path", True, lambda: bus_cycle("concurrent")),
+            (f"{n_buses} buses read concurrently (thread per port), lean path", True,
+             lambda: bus_cycle("concurrent")),
+            (f"{n_buses} buses read multiplexed (one select), lean path", True,
+             lambda: bus_cycle("multiplexed")),
             ("driver tick (read, teleop, write, blocks), sequential", True, lambda: tick("sequential")),
             ("driver tick (read, teleop, write, blocks), concurrent", True, lambda: tick("concurrent")),
+            ("driver tick (read, teleop, write, blocks), multiplexed", True, lambda: tick("multiplexed")),
         ]
         rounds = 10
         per_round = max(1, cycles // rounds)
@@ -187,7 +193,8 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
                 emu_cpu[label] += sum(e.cpu_s() for e in emus) - e0
         faults = bus_faults[0] + sum(p.counters["bus_faults"] for p in pairs)
         retries = sum(b.stats["retries"] for b in buses)
-        readers["concurrent"].close()
+        for reader in readers.values():
+            reader.close()
         driver.torque_off()
     finally:
         for b in buses:

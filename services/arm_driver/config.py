@@ -3,7 +3,7 @@ format) plus the Zenoh settings of the host it runs on. Every error names the fi
 allowed.
 
     [rigs.<rig>]        host, robot, backend ("sim" | "dynamixel"), task, pace, operator, world_rate_hz,
-                        block, bus_io ("auto" | "sequential" | "concurrent")
+                        block, bus_io ("auto" | "sequential" | "multiplexed" | "concurrent")
     [rigs.<rig>.chunks] timeout_s, blend_s, ensemble_m, path_velocity, limit_margin, ref_tolerance, replan_s,
                         threshold
     [rigs.<rig>.arms.<arm>]  leader_port, follower_port, leader_ids, follower_ids, baud
@@ -26,7 +26,7 @@ from common.transport import TransportConfig
 BACKENDS = ("sim", "dynamixel")
 PACES = ("realtime", "lockstep")
 OPERATORS = ("scripted", "none")
-BUS_IO = ("auto", "sequential", "concurrent")  # services.arm_driver.bus_io
+BUS_IO = ("auto", "sequential", "multiplexed", "concurrent")  # services.arm_driver.bus_io
 
 
 @dataclass(frozen=True)

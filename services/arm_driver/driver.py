@@ -97,7 +97,7 @@ class ArmDriver:
         bus_io: str = "auto",
     ) -> None:
         """bus_io: how a tick reads the buses (services.arm_driver.bus_io): "auto" (all at once on
-        hardware, in sequence in sim), "sequential" or "concurrent"."""
+        hardware, multiplexed; in sequence in sim), "sequential", "multiplexed" or "concurrent"."""
         self.rig = rig
         self.pairs = pairs
         self.by_name = {p.name: p for p in pairs}
@@ -153,7 +153,7 @@ class ArmDriver:
                 self.set_mode(p, cmd.mode, reason=cmd.reason)
 
     def _read(self) -> None:
-        # Every bus of the rig, concurrently on hardware; the fault path runs here, on the loop thread, once
+        # Every bus of the rig, overlapped on hardware; the fault path runs here, on the loop thread, once
         # no bus is in use any more.
         faults = self.io.read()
         if faults:

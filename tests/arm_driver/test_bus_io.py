@@ -1,7 +1,9 @@
 """Reading a rig's buses all at once (services.arm_driver.bus_io): two leader/follower pairs on four
-DynamixelBuses through the real dynamixel-sdk, each on its own protocol emulator on a pty. Concurrent reads
-give exactly what sequential reads give, a fault on any one bus takes the driver's fault path (estop, torque
-off) for its pair only, and sim rigs stay sequential. States and counts only, never timings."""
+DynamixelBuses through the real dynamixel-sdk, each on its own protocol emulator on a pty. Multiplexed reads
+(one select over every port) and concurrent reads (a thread per port) give exactly what sequential reads give,
+a fault on any one bus takes the driver's fault path (estop, torque off) for its pair only, a bus whose
+overlapped reply is bad or that cannot overlap is read whole with its usual fallback, and sim rigs stay
+sequential. States and counts only, never timings."""
 
 from __future__ import annotations
 
@@ -26,15 +28,15 @@ IDS = [1, 2, 3, 4, 5]
 ARMS = ("left", "right")
 
 
-@pytest.fixture
-def four_buses() -> Iterator[tuple[ArmDriver, list[DxlEmulator]]]:
+@pytest.fixture(params=["multiplexed", "concurrent"])
+def four_buses(request: pytest.FixtureRequest) -> Iterator[tuple[ArmDriver, list[DxlEmulator]]]:
     """A two-pair OMX rig on four emulated buses (leader, follower of left, then of right), every pair in
-    idle (torque on, zero current), and the driver's bus reader concurrent."""
+    idle (torque on, zero current), and the driver's bus reader overlapped (each way in turn)."""
     robot = load_robot_config("omx")
     emus = [DxlEmulator(IDS, baud=4_000_000).start() for _ in range(4)]
     buses = [DynamixelBus(e.port, IDS, rx_timeout_ms=60.0, retries=3).connect() for e in emus]
     rig = RigConfig(name="hw", host="", robot="omx", backend="dynamixel", task="", operator="none",
-                    arms=tuple(ArmConfig(a) for a in ARMS), bus_io="concurrent")
+                    arms=tuple(ArmConfig(a) for a in ARMS), bus_io=request.param)
     out: queue.SimpleQueue = queue.SimpleQueue()
     pairs = [make_pair(i, arm, rig, robot, buses[2 * i], buses[2 * i + 1], out) for i, arm in enumerate(ARMS)]
     driver = ArmDriver("hw", pairs, out, bus_io=rig.bus_io)
@@ -58,9 +60,9 @@ def _snapshot(driver: ArmDriver) -> list[np.ndarray]:
     return [a.copy() for p in driver.pairs for a in (p.lp, p.lv, p.lc, p.fp, p.fv, p.fc)]
 
 
-def test_concurrent_reads_agree_with_sequential_reads(four_buses) -> None:  # noqa: ANN001
+def test_overlapped_reads_agree_with_sequential_reads(four_buses) -> None:  # noqa: ANN001
     driver, emus = four_buses
-    assert driver.io.concurrent and driver.io.lanes == 4
+    assert driver.io.overlapped and driver.io.lanes == 4
     for p in driver.pairs:
         driver.set_mode(p, "estop", reason="torque off: the shafts stay where the hand puts them")
     for k, emu in enumerate(emus):
@@ -78,7 +80,7 @@ def test_concurrent_reads_agree_with_sequential_reads(four_buses) -> None:  # no
         assert np.allclose(p.fp, _pose(2 * i + 1), atol=1.5 * xm430.RAD_PER_COUNT)
 
 
-def test_ticks_run_on_concurrent_reads(four_buses) -> None:  # noqa: ANN001
+def test_ticks_run_on_overlapped_reads(four_buses) -> None:  # noqa: ANN001
     driver, emus = four_buses
     for p in driver.pairs:
         driver.set_mode(p, "teleop", reason="test")
@@ -147,6 +149,38 @@ def test_bus_fault_from_a_lane_is_reported_for_its_pair(four_buses) -> None:  # 
     emus[2].silence(1)  # the right pair's leader bus
     faults = driver.io.read()
     assert [i for i, _ in faults] == [1] and isinstance(faults[0][1], BusFault)
+
+
+def test_a_bad_overlapped_reply_or_a_bus_that_cannot_overlap_is_read_whole(four_buses) -> None:  # noqa: ANN001
+    """Multiplexed: a garbled reply on one bus falls back within the same read (read()'s plain sync read),
+    a bus on the SDK path reads whole beside the overlapped ones, and every pair still gets its own values."""
+    driver, emus = four_buses
+    if not driver.io.mode.startswith("multiplexed"):
+        pytest.skip("the multiplexed reader's fallbacks")
+    for p in driver.pairs:
+        driver.set_mode(p, "estop", reason="torque off: the shafts stay where the hand puts them")
+    for k, emu in enumerate(emus):
+        for j, theta in zip(IDS, _pose(k), strict=True):
+            emu.move_by_hand(j, float(theta))
+    buses = [b for p in driver.pairs for b in (p.leader, p.follower)]
+    emus[1].corrupt_next(2, 1)  # the left follower's next status packet fails its CRC
+    buses[2].lean_path = False  # the right leader reads through the SDK: it cannot overlap
+    fast_failures = buses[1].stats["fast_failures"]
+    assert driver.io.read() == []
+    assert buses[1].stats["fast_failures"] == fast_failures + 1
+    for i, p in enumerate(driver.pairs):
+        assert np.allclose(p.lp, _pose(2 * i), atol=1.5 * xm430.RAD_PER_COUNT)
+        assert np.allclose(p.fp, _pose(2 * i + 1), atol=1.5 * xm430.RAD_PER_COUNT)
+
+
+def test_hardware_rigs_read_multiplexed_by_default(four_buses) -> None:  # noqa: ANN001
+    driver, _ = four_buses
+    auto = BusReader(driver.pairs, "auto")
+    try:
+        assert auto.mode == "multiplexed (4 lanes)"
+        assert auto.read() == []
+    finally:
+        auto.close()
 
 
 def test_sim_rigs_read_in_sequence_and_bad_bus_io_is_named() -> None:

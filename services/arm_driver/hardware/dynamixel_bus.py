@@ -63,6 +63,7 @@ _PORT_ERRORS = (OSError, ValueError, termios.error)
 _HEADER = b"\xff\xff\xfd"
 _INST_FAST_SYNC_READ = 0x8A
 _INST_SYNC_WRITE = 0x83
+_IN_FLIGHT = 1  # read_begin() sent a request whose reply is not taken yet (SDK results are 0 or negative)
 
 
 def _packet(dxl_id: int, inst: int, params: bytes) -> bytearray:
@@ -229,8 +230,9 @@ class DynamixelBus:
                    xm430.STATE_BLOCK_SIZE & 0xFF, xm430.STATE_BLOCK_SIZE >> 8, *self.ids])))
         assert self._fast_request.find(_HEADER, 1) < 0  # IDs <= 252, address 126: never needs stuffing
         self._fast_view = memoryview(self._fast_buf)
-        self._fast_ids = np.array(self.ids, dtype=np.uint8)
-        self._fast_id_field = self._fast_rec["id"]
+        self._fast_id_bytes = bytes(self.ids)  # where the reply carries them: buf[9::_SEG]
+        self._rx_fd, self._rx_got, self._rx_deadline = -1, 0, 0.0  # the fast read in progress
+        self._first_result: int | None = None  # read_begin()'s attempt, for read_end()
         self._sync_packets = {addr: _SyncWritePacket(self.ids, addr, size)
                               for addr, size in ((ADDR["Goal_Current"], 2), (ADDR["Goal_Velocity"], 4),
                                                  (ADDR["Goal_Position"], 4))}
@@ -430,46 +432,116 @@ class DynamixelBus:
         status packet lands in the preallocated buffer, and header, length, IDs and CRC are checked against
         what this request must get back. Anything else is RX_CORRUPT and the caller's fallback (the SDK's
         plain sync read, which resynchronizes on a header) takes over within the same attempt."""
+        result = self._fast_send()
+        if result != sdk.COMM_SUCCESS:
+            return result
+        fd = self._rx_fd
+        while True:
+            remaining = self._rx_deadline - time.perf_counter()
+            if remaining <= 0.0:
+                return self._fast_expired()
+            try:
+                if not select.select((fd,), (), (), remaining)[0]:
+                    continue
+            except _PORT_ERRORS as e:
+                raise self._port._lost(e) from e
+            result = self._fast_receive()
+            if result is not None:
+                return result
+
+    def _fast_send(self) -> int:
+        """Stale input out (an earlier timed-out reply), the prebuilt request in; the receive starts empty."""
         port = self._port
         fd = port.ser.fd
-        need = self._expected_len
-        view, buf = self._fast_view, self._fast_buf
+        request = self._fast_request
         try:
-            termios.tcflush(fd, termios.TCIFLUSH)  # stale bytes of an earlier timed-out reply go first
-            request = self._fast_request
+            termios.tcflush(fd, termios.TCIFLUSH)
             try:
                 sent = os.write(fd, request)
             except BlockingIOError:
                 return sdk.COMM_TX_FAIL  # the port's output buffer is full: retried by the caller
             while sent < len(request):
                 sent += os.write(fd, request[sent:])
-            deadline = time.perf_counter() + (port.tx_time_per_byte * (len(request) + need)
-                                              + port.rx_timeout_ms) * 1e-3
-            got = 0
-            while got < need:
-                remaining = deadline - time.perf_counter()
-                if remaining <= 0.0:
-                    return sdk.COMM_RX_TIMEOUT if got == 0 else sdk.COMM_RX_CORRUPT
-                if not select.select((fd,), (), (), remaining)[0]:
-                    continue
-                try:
-                    k = os.readv(fd, (view[got:],))
-                except BlockingIOError:
-                    continue
-                if k == 0:  # readable but no data: the far end is gone (as pyserial reports it)
-                    raise OSError("device reports readiness to read but returned no data")
-                if got < 7 <= got + k and (buf[:3] != _HEADER or buf[4] != sdk.BROADCAST_ID
-                                           or buf[5] | (buf[6] << 8) != need - 7):
-                    return sdk.COMM_RX_CORRUPT  # e.g. an instruction-error status from firmware without 0x8A
-                got += k
         except _PORT_ERRORS as e:
             raise port._lost(e) from e
-        if buf[7] != 0x55 or not np.array_equal(self._fast_id_field, self._fast_ids):
+        self._rx_fd, self._rx_got = fd, 0
+        self._rx_deadline = time.perf_counter() + (port.tx_time_per_byte * (len(request) + self._expected_len)
+                                                   + port.rx_timeout_ms) * 1e-3
+        return sdk.COMM_SUCCESS
+
+    def _fast_receive(self) -> int | None:
+        """Take what has arrived of the status packet (one non-blocking read): None while it is incomplete,
+        else the result, the packet checked."""
+        need, got, buf = self._expected_len, self._rx_got, self._fast_buf
+        try:
+            k = os.readv(self._rx_fd, (self._fast_view[got:],))
+            if k == 0:  # readable but no data: the far end is gone (as pyserial reports it)
+                raise OSError("device reports readiness to read but returned no data")
+        except BlockingIOError:
+            return None
+        except _PORT_ERRORS as e:
+            raise self._port._lost(e) from e
+        if got < 7 <= got + k and (buf[:3] != _HEADER or buf[4] != sdk.BROADCAST_ID
+                                   or buf[5] | (buf[6] << 8) != need - 7):
+            return sdk.COMM_RX_CORRUPT  # e.g. an instruction-error status from firmware without 0x8A
+        got += k
+        self._rx_got = got
+        if got < need:
+            return None
+        if buf[7] != 0x55 or buf[9:need:_SEG] != self._fast_id_bytes:
             return sdk.COMM_RX_CORRUPT
         if crc16(buf, need - 2) != buf[need - 2] | (buf[need - 1] << 8):
             return sdk.COMM_RX_CORRUPT
         self._rec, self._fields = self._fast_rec, self._fast_fields
         return sdk.COMM_SUCCESS
+
+    def _fast_expired(self) -> int:
+        return sdk.COMM_RX_TIMEOUT if self._rx_got == 0 else sdk.COMM_RX_CORRUPT
+
+    # ---- one read overlapped with other buses' (services.arm_driver.bus_io, "multiplexed")
+    def read_begin(self) -> int | None:
+        """Send this cycle's read request and return the port's file descriptor, for a caller that waits on
+        several buses' replies in one select(); None where this bus does not read that way (plain sync read,
+        the SDK path, a request the port refused): read_end() then does the whole read. Every read_begin()
+        is followed by read_end() before the bus is used otherwise."""
+        self._require_connected()
+        self._first_result = None
+        if not (self.use_fast_sync_read and self.lean_path):
+            return None
+        result = self._fast_send()
+        if result != sdk.COMM_SUCCESS:
+            self._first_result = result  # read_end() goes on from this failed attempt
+            return None
+        self._first_result = _IN_FLIGHT
+        return self._rx_fd
+
+    @property
+    def read_deadline(self) -> float:
+        """perf_counter() time by which the status packet of read_begin() is due (wire time + rx timeout)."""
+        return self._rx_deadline
+
+    def read_poll(self) -> bool:
+        """Once select() says the port is readable: take what has arrived. True when this read needs no more
+        waiting (the packet complete, or bad)."""
+        result = self._fast_receive()
+        if result is None:
+            return False
+        self._first_result = result
+        return True
+
+    def read_expire(self) -> None:
+        """The deadline passed with the packet incomplete and nothing more to read: the attempt failed."""
+        self._first_result = self._fast_expired()
+
+    def read_end(self, pos_out: np.ndarray, vel_out: np.ndarray, cur_out: np.ndarray) -> None:
+        """read() for a read begun with read_begin(): the overlapped attempt counts as read()'s first, so a
+        failed one goes on with read()'s own fallback and retries, and a fault raises BusFault alike."""
+        first, self._first_result = self._first_result, None
+        if first == _IN_FLIGHT:  # never polled to its end: the bytes may still come; start over
+            first = None
+        self._require_connected()
+        self._transact_read(first)
+        self._convert(pos_out, vel_out, cur_out)
 
     def _read_fast_sdk(self) -> int:
         ph, port = self._ph, self._port
@@ -510,13 +582,15 @@ class DynamixelBus:
         self._rec, self._fields = self._plain_rec, self._plain_fields
         return sdk.COMM_SUCCESS
 
-    def _transact_read(self) -> None:
+    def _transact_read(self, first: int | None = None) -> None:
+        """One read with retries and the plain-read fallback. first: the result of a fast read already tried
+        (read_begin/read_poll), taken as the first attempt's."""
         result = sdk.COMM_TX_FAIL
         for attempt in range(self.retries + 1):
             if attempt:
                 self.stats["retries"] += 1
             if self.use_fast_sync_read:
-                result = self._read_fast()
+                result = first if attempt == 0 and first is not None else self._read_fast()
                 if result == sdk.COMM_SUCCESS:
                     self._fast_fail_streak = 0
                     return
@@ -539,6 +613,10 @@ class DynamixelBus:
     def read(self, pos_out: np.ndarray, vel_out: np.ndarray, cur_out: np.ndarray) -> None:
         self._require_connected()
         self._transact_read()
+        self._convert(pos_out, vel_out, cur_out)
+
+    def _convert(self, pos_out: np.ndarray, vel_out: np.ndarray, cur_out: np.ndarray) -> None:
+        """The status errors of the read just made (a hardware alert is a fault), then its values in SI."""
         self.stats["reads"] += 1
         err, pos, vel, cur = self._fields
         if err.any():
