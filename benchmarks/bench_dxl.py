@@ -19,7 +19,8 @@ concurrently (one thread per port) and multiplexed (every request out, the repli
 the loop thread: the driver's default on hardware); then the full driver tick in sequence, concurrently and
 multiplexed. The target
 (issue 16): read + write of all four within 1 ms. On a 2-vCPU VM the four emulators' Python shares the two
-cores with the host, which no robot PC's motors do: the rows beside each other are the comparison.
+cores with the host, which no robot PC's motors do (they run at a lower priority than the host, so that
+waking one does not preempt the driver under test): the rows beside each other are the comparison.
 """
 
 from __future__ import annotations
@@ -57,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rig-buses", type=int, default=4,
                         help="buses of the whole-rig rows (2 ALPHA-alpha pairs need 4; 0 skips them)")
     parser.add_argument("--rig-cycles", type=int, default=2000, help="measured cycles per whole-rig row")
+    parser.add_argument("--emulator-nice", type=int, default=5,
+                        help="niceness of the whole-rig rows' emulators (default 5: below the host under "
+                             "test, as motors never take its CPU; 0: the host's own)")
 
 
 def _measure(port: str, n: int, baud: int, fast: bool, cycles: int, emu) -> dict[str, float]:
@@ -103,7 +107,7 @@ def _drain(driver) -> None:  # noqa: ANN001
             driver.pairs[item.arm_index].block.release(item)
 
 
-def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
+def rig_rows(n_buses: int, cycles: int, wire_model: bool, nice: int = 5) -> list[list[object]]:
     """The whole-rig rows (module docstring): ALPHA-alpha pairs on `n_buses` emulated buses."""
     import queue
 
@@ -120,8 +124,11 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
     ids = list(range(1, n + 1))
     baud = 4_000_000
     # the emulators sleep instead of spinning before a reply is due: four spinning processes would take the
-    # two cores from the host under test (replies come a little late, never early)
-    emus = [EmulatorProcess(ids, baud=baud, wire_timing=wire_model, spin_s=0.0) for _ in range(n_buses)]
+    # two cores from the host under test (replies come a little late, never early); and they run at a lower
+    # priority than the host (`nice`), so that waking one does not preempt the driver under test, as
+    # motors on a real bus never do
+    emus = [EmulatorProcess(ids, baud=baud, wire_timing=wire_model, spin_s=0.0, nice=nice)
+            for _ in range(n_buses)]
     buses = []
     try:
         for e in emus:
@@ -258,10 +265,10 @@ def run(args: argparse.Namespace) -> int:
           "motors do not take from the host. Target (DESIGN.md 10): wire calc "
           "<= 0.6 ms for 7 motors at 4 Mbps.\nThis VM is shared and freezes; quote medians.", flush=True)
     if args.rig_buses > 0:
-        rows = rig_rows(args.rig_buses, args.rig_cycles, not args.no_wire_model)
+        rows = rig_rows(args.rig_buses, args.rig_cycles, not args.no_wire_model, args.emulator_nice)
         print_table(
             f"whole rig: {args.rig_buses // 2} ALPHA-alpha pair(s), {args.rig_buses} buses x 7 motors "
-            "at 4 Mbps, "
+            f"at 4 Mbps (emulators at nice {args.emulator_nice:+d}), "
             f"{args.rig_cycles} cycles per row in 10 interleaved rounds (ms; target: read + write of all "
             "within 1 ms)",
             ["cycle", "median", "p10", "host CPU", "emus CPU", "vs SDK seq.", ">1ms", "1 kHz fits"], rows)

@@ -7,15 +7,18 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import multiprocessing as mp
+import os
 import time
 from collections.abc import Iterable
 from multiprocessing.connection import Connection
 from typing import Any
 
 
-def _child(conn: Connection, ids: list[int], kwargs: dict[str, Any]) -> None:
+def _child(conn: Connection, ids: list[int], kwargs: dict[str, Any], nice: int) -> None:
     from .emulator import DxlEmulator
 
+    if nice:
+        os.nice(nice)  # before the serving thread starts: threads inherit it
     emu = DxlEmulator(ids, **kwargs).start()
     conn.send(emu.port)
     try:
@@ -43,10 +46,12 @@ class EmulatorProcess:
     """`with EmulatorProcess([1, 2, 3], baud=4_000_000, wire_timing=True) as emu: DynamixelBus(emu.port,
     ...)`"""
 
-    def __init__(self, ids: Iterable[int], **kwargs: Any) -> None:
+    def __init__(self, ids: Iterable[int], *, nice: int = 0, **kwargs: Any) -> None:
+        """kwargs: DxlEmulator's. nice: the child's niceness increment; a benchmark gives the host under test
+        the CPU first, as motors on a real bus never take it from the host."""
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_child, args=(child, list(ids), kwargs), daemon=True,
+        self._proc = ctx.Process(target=_child, args=(child, list(ids), kwargs, nice), daemon=True,
                                  name="dxl-emulator")
         self._proc.start()
         if not self._conn.poll(30.0):
