@@ -167,6 +167,7 @@ def _bench_once(ckpt: Path, seconds: float, threads: int, wake_us: int, label: s
             t_end = time.monotonic() + seconds
             next_t = time.monotonic()
             sent = 0
+            put_ms: list[float] = []  # the rig's own side: the two frames and the state block put
             while time.monotonic() < t_end:
                 now = time.time_ns()
                 for c, p in pubs.items():
@@ -189,6 +190,7 @@ def _bench_once(ckpt: Path, seconds: float, threads: int, wake_us: int, label: s
                         follower=sig,
                     )
                 )
+                put_ms.append((time.time_ns() - now) / 1e6)
                 sent += 1
                 next_t += 0.01
                 time.sleep(max(0.0, next_t - time.monotonic()))
@@ -207,6 +209,14 @@ def _bench_once(ckpt: Path, seconds: float, threads: int, wake_us: int, label: s
     model = st.stats.get("model_ms_median", float("nan")) if st else float("nan")
     predict = st.stats.get("infer_ms_median", float("nan")) if st else float("nan")
     med = float(np.median(lat)) if lat else float("nan")
+
+    def stat(name: str) -> float:
+        return st.stats.get(name, float("nan")) if st else float("nan")
+
+    # where the time goes, on the one wall clock of this host: the rig's puts, transport to the server (the
+    # state's age on arrival, which includes the puts), the server (arrival -> chunk published), and the
+    # rest, transport back to the arm (obs -> chunk minus the two before it; medians: roughly additive)
+    hop_in, server_ms = stat("state_age_on_arrival_ms_median"), stat("state_to_chunk_ms_median")
     rows = [
         [
             "observation -> chunk at the arm",
@@ -218,8 +228,10 @@ def _bench_once(ckpt: Path, seconds: float, threads: int, wake_us: int, label: s
         ["predict incl. preprocessing", "", f"{predict:.2f}", ""],
         ["state arrival -> forward starts (server: assembly, decode wait)", "",
          f"{st.stats.get('state_to_forward_ms_median', float('nan')):.2f}" if st else "-", ""],
-        ["state arrival -> chunk published (server)", "",
-         f"{st.stats.get('state_to_chunk_ms_median', float('nan')):.2f}" if st else "-", ""],
+        ["state arrival -> chunk published (server)", "", f"{server_ms:.2f}", ""],
+        ["rig: two frames + state block put", len(put_ms), f"{np.median(put_ms):.2f}" if put_ms else "-", ""],
+        ["observation -> state at the server (puts + transport in)", "", f"{hop_in:.2f}", ""],
+        ["chunk published -> at the arm (rest: transport out)", "", f"{med - hop_in - server_ms:.2f}", ""],
         ["e2e minus model (target <= 3 ms)", "", f"{med - model:.2f}", ""],
     ]
     print_table(

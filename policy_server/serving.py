@@ -130,6 +130,9 @@ class RigState:
     model_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # the network's forward alone
     e2e_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # state arrival -> chunk published
     wait_ms: deque = field(default_factory=lambda: deque(maxlen=200))  # state arrival -> forward starts
+    # this host's wall clock at a state block's arrival minus its newest sample's time: the transport's delay
+    # where the rig stamps with the same clock (one host, as bench e2e runs), else that plus the clock offset
+    arrival_age_ms: deque = field(default_factory=lambda: deque(maxlen=200))
     boundaries: EpisodeBoundaries | None = None  # recurrent checkpoints: when the rig's state starts afresh
 
     def reject(self, reason: str) -> None:
@@ -242,6 +245,7 @@ class PolicyServer:
                 rs.window.add_block(arm, msg)
                 rs.arrival_wall = time.perf_counter()
             self._wake.set()
+            rs.arrival_age_ms.append((time.time_ns() - msg.t_ns - (msg.n - 1) * msg.dt_ns) / 1e6)
 
         return cb
 
@@ -283,6 +287,8 @@ class PolicyServer:
                 stats["state_to_chunk_ms_median"] = float(np.median(rs.e2e_ms))
             if rs.wait_ms:
                 stats["state_to_forward_ms_median"] = float(np.median(rs.wait_ms))
+            if rs.arrival_age_ms:
+                stats["state_age_on_arrival_ms_median"] = float(np.median(rs.arrival_age_ms))
             now = rs.now_ns()
             last = rs.last_planned
             if last is not None and now is not None:
