@@ -149,7 +149,14 @@ class _Multiplexed:
                 ready = select.select(tuple(waiting), (), (), max(0.0, due - clock()))[0]
                 for fd in ready:
                     lane, k = waiting[fd]
-                    if lanes[lane][k][1].read_poll():
+                    try:
+                        done = lanes[lane][k][1].read_poll()
+                    except BusFault as exc:  # the port is gone: that bus's fault, the others read on
+                        del waiting[fd]
+                        self._found.append((lane, k, lanes[lane][k][0], exc))
+                        self._start(lane, k + 1)
+                        continue
+                    if done:
                         del waiting[fd]
                         self._end(lane, k)
                 if not ready:  # nothing more arrived by the earliest deadline: those reads failed

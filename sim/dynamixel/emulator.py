@@ -193,9 +193,11 @@ class DxlEmulator:
         if self.link:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(self.link)
-        for fd in (self._master, self._slave):
-            with contextlib.suppress(OSError):
-                os.close(fd)
+        fds, self._master, self._slave = (self._master, self._slave), -1, -1  # once: a second stop() must not
+        for fd in fds:                                                       # close a reused descriptor
+            if fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
 
     def __enter__(self) -> DxlEmulator:
         return self.start()

@@ -173,6 +173,15 @@ def test_a_bad_overlapped_reply_or_a_bus_that_cannot_overlap_is_read_whole(four_
         assert np.allclose(p.fp, _pose(2 * i + 1), atol=1.5 * xm430.RAD_PER_COUNT)
 
 
+def test_a_bus_whose_port_is_gone_faults_its_pair_and_the_other_pair_reads_on(four_buses) -> None:  # noqa: ANN001
+    driver, emus = four_buses
+    emus[3].stop()  # the right follower's adapter is unplugged: its pty is closed
+    faults = driver.io.read()
+    assert [i for i, _ in faults] == [1] and isinstance(faults[0][1], BusFault)
+    assert "serial I/O failed" in str(faults[0][1]) or "not answering" in str(faults[0][1])
+    assert driver.io.read() != [] and not any(i == 0 for i, _ in driver.io.read())
+
+
 def test_hardware_rigs_read_multiplexed_by_default(four_buses) -> None:  # noqa: ANN001
     driver, _ = four_buses
     auto = BusReader(driver.pairs, "auto")
