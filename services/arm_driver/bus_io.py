@@ -9,15 +9,15 @@ and the status packet cross the wire. In sequence four such waits add up past th
 cost about one. Two ways to overlap them (buses that share a port stay in one lane, in order: a port carries
 one transaction at a time):
 
-- "multiplexed" (what "auto" picks on hardware): the loop thread sends every lane's request, then waits for
-  all the replies in one select() and finishes each bus's read as its packet completes (DynamixelBus
-  read_begin / read_poll / read_end). No thread hand-offs: on a small host every wake-up of another thread
-  costs more than a bus's whole Python side, and the threads would take turns on the GIL anyway. A bus that
-  does not read that way (a plain sync read, the SDK path), or whose overlapped attempt failed, is read whole
-  by read_end() with the same retries and fallbacks as read().
-- "concurrent": one persistent worker thread per lane besides the first, which the loop thread serves itself;
-  the serial reads block in select()/read() with the GIL released. Kept for comparison (`biact bench dxl`
-  prints both).
+- "concurrent" (what "auto" picks on hardware): one persistent worker thread per lane besides the first,
+  which the loop thread serves itself; the serial reads block in select()/read() with the GIL released.
+- "multiplexed": the loop thread sends every lane's request, then waits for all the replies in one select()
+  and finishes each bus's read as its packet completes (DynamixelBus read_begin / read_poll / read_end). No
+  thread hand-offs and no turns on the GIL: it costs the host less CPU per tick, but on an oversubscribed CPU
+  its one thread gets a smaller share than the lanes' threads do, and its median tick was slower there
+  (docs/choices.md has both). A bus that does not read that way (a plain sync read, the SDK path), or whose
+  overlapped attempt failed, is read whole by read_end() with the same retries and fallbacks as read().
+`biact bench dxl` prints both side by side.
 
 Sim buses (SimBus) compute in Python under the GIL: there is nothing to overlap, so "auto" keeps them in
 sequence. Writes stay sequential on the loop thread in every mode (a sync write is transmit-only: no wait to
@@ -178,7 +178,7 @@ class BusReader:
     """Reads every pair's leader and follower for one tick (module docstring)."""
 
     def __init__(self, pairs: Sequence[Any], how: str = "auto", *, stall_s: float = 2.0) -> None:
-        """Lanes by serial port, in pair order. how: "auto" (multiplexed when every bus is on a serial port
+        """Lanes by serial port, in pair order. how: "auto" (concurrent when every bus is on a serial port
         and there is more than one port), "sequential", "multiplexed" or "concurrent"."""
         if how not in MODES:
             raise ValueError(f"bus_io={how!r}: allowed {', '.join(MODES)}")
@@ -199,8 +199,8 @@ class BusReader:
         buses = [b for p in pairs for b in (p.leader, p.follower)]
         hardware = all(_is_hardware(b) for b in buses)
         groups = list(lanes.values())
-        self.concurrent = len(lanes) > 1 and self.how == "concurrent"
-        multiplexed = len(lanes) > 1 and (self.how == "multiplexed" or (self.how == "auto" and hardware))
+        self.concurrent = len(lanes) > 1 and (self.how == "concurrent" or (self.how == "auto" and hardware))
+        multiplexed = len(lanes) > 1 and self.how == "multiplexed"
         self._mux = _Multiplexed(groups) if multiplexed else None
         if self.concurrent:
             self._own = tuple(groups[0])

@@ -97,7 +97,7 @@ class ArmDriver:
         bus_io: str = "auto",
     ) -> None:
         """bus_io: how a tick reads the buses (services.arm_driver.bus_io): "auto" (all at once on
-        hardware, multiplexed; in sequence in sim), "sequential", "multiplexed" or "concurrent"."""
+        hardware, a thread per port; in sequence in sim), "sequential", "multiplexed" or "concurrent"."""
         self.rig = rig
         self.pairs = pairs
         self.by_name = {p.name: p for p in pairs}

@@ -182,11 +182,11 @@ def test_a_bus_whose_port_is_gone_faults_its_pair_and_the_other_pair_reads_on(fo
     assert driver.io.read() != [] and not any(i == 0 for i, _ in driver.io.read())
 
 
-def test_hardware_rigs_read_multiplexed_by_default(four_buses) -> None:  # noqa: ANN001
+def test_hardware_rigs_read_concurrently_by_default(four_buses) -> None:  # noqa: ANN001
     driver, _ = four_buses
     auto = BusReader(driver.pairs, "auto")
     try:
-        assert auto.mode == "multiplexed (4 lanes)"
+        assert auto.mode == "concurrent (4 lanes)"
         assert auto.read() == []
     finally:
         auto.close()
