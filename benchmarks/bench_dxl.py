@@ -14,10 +14,13 @@ Then a robot PC's whole rig (`--rig-buses 4`, 0 skips it): two ALPHA-α pairs (7
 emulated buses at 4 Mbps with wire timing, each emulator in its own process, through the arm driver's own
 bus reader (services.arm_driver.bus_io) and its own tick (ArmDriver.step: read all four -> controllers ->
 write all four -> state blocks). Side by side, in interleaved rounds so the shared VM's load falls on every
-row alike: the four reads in sequence with the SDK's packet code, in sequence on the bus's lean path, and
-concurrently (one thread per port); then the full driver tick in sequence and concurrently. The target
+row alike: the four reads in sequence with the SDK's packet code, in sequence on the bus's lean path,
+concurrently (one thread per port) and multiplexed (every request out, the replies awaited in one select() on
+the loop thread: the driver's default on hardware); then the full driver tick in sequence, concurrently and
+multiplexed. The target
 (issue 16): read + write of all four within 1 ms. On a 2-vCPU VM the four emulators' Python shares the two
-cores with the host, which no robot PC's motors do: the rows beside each other are the comparison.
+cores with the host, which no robot PC's motors do (they run at a lower priority than the host, so that
+waking one does not preempt the driver under test): the rows beside each other are the comparison.
 """
 
 from __future__ import annotations
@@ -55,6 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rig-buses", type=int, default=4,
                         help="buses of the whole-rig rows (2 ALPHA-alpha pairs need 4; 0 skips them)")
     parser.add_argument("--rig-cycles", type=int, default=2000, help="measured cycles per whole-rig row")
+    parser.add_argument("--emulator-nice", type=int, default=5,
+                        help="niceness of the whole-rig rows' emulators (default 5: below the host under "
+                             "test, as motors never take its CPU; 0: the host's own)")
 
 
 def _measure(port: str, n: int, baud: int, fast: bool, cycles: int, emu) -> dict[str, float]:
@@ -74,6 +80,7 @@ def _measure(port: str, n: int, baud: int, fast: bool, cycles: int, emu) -> dict
         emu.call("reset_stats")
         dts = np.empty(cycles)
         clock = time.perf_counter
+        emu_cpu0 = emu.cpu_s()
         cpu0 = time.process_time()
         for k in range(cycles):
             t0 = clock()
@@ -81,12 +88,13 @@ def _measure(port: str, n: int, baud: int, fast: bool, cycles: int, emu) -> dict
             bus.write_current(zero)
             dts[k] = clock() - t0
         cpu = (time.process_time() - cpu0) / cycles
+        emu_cpu = (emu.cpu_s() - emu_cpu0) / cycles
         st = emu.stats()
         retries = bus.stats["retries"]
     return {"median": float(np.median(dts)), "p10": float(np.percentile(dts, 10)),
             "over_1ms": int((dts > 1e-3).sum()), "emu_busy": st["busy_s"] / cycles,
             "emu_wire": st["wire_s"] / cycles, "bytes": (st["bytes_in"] + st["bytes_out"]) / cycles,
-            "retries": retries, "cpu": cpu}
+            "retries": retries, "cpu": cpu, "emu_cpu": emu_cpu}
 
 
 def _drain(driver) -> None:  # noqa: ANN001
@@ -99,7 +107,7 @@ def _drain(driver) -> None:  # noqa: ANN001
             driver.pairs[item.arm_index].block.release(item)
 
 
-def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
+def rig_rows(n_buses: int, cycles: int, wire_model: bool, nice: int = 5) -> list[list[object]]:
     """The whole-rig rows (module docstring): ALPHA-alpha pairs on `n_buses` emulated buses."""
     import queue
 
@@ -116,8 +124,11 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
     ids = list(range(1, n + 1))
     baud = 4_000_000
     # the emulators sleep instead of spinning before a reply is due: four spinning processes would take the
-    # two cores from the host under test (replies come a little late, never early)
-    emus = [EmulatorProcess(ids, baud=baud, wire_timing=wire_model, spin_s=0.0) for _ in range(n_buses)]
+    # two cores from the host under test (replies come a little late, never early); and they run at a lower
+    # priority than the host (`nice`), so that waking one does not preempt the driver under test, as
+    # motors on a real bus never do
+    emus = [EmulatorProcess(ids, baud=baud, wire_timing=wire_model, spin_s=0.0, nice=nice)
+            for _ in range(n_buses)]
     buses = []
     try:
         for e in emus:
@@ -132,7 +143,7 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
         driver = ArmDriver("bench", pairs, out, bus_io="sequential")
         for p in pairs:
             driver.set_mode(p, "teleop", reason="bench")
-        readers = {how: BusReader(pairs, how) for how in ("sequential", "concurrent")}
+        readers = {how: BusReader(pairs, how) for how in ("sequential", "multiplexed", "concurrent")}
         zero = np.zeros(n)
 
         bus_faults = [0]
@@ -158,14 +169,19 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
         configs = [  # (label, lean path, call)
             (f"{n_buses} buses read in sequence, SDK packets", False, lambda: bus_cycle("sequential")),
             (f"{n_buses} buses read in sequence, lean path", True, lambda: bus_cycle("sequential")),
-            (f"{n_buses} buses read concurrently, lean path", True, lambda: bus_cycle("concurrent")),
+            (f"{n_buses} buses read concurrently (thread per port), lean path", True,
+             lambda: bus_cycle("concurrent")),
+            (f"{n_buses} buses read multiplexed (one select), lean path", True,
+             lambda: bus_cycle("multiplexed")),
             ("driver tick (read, teleop, write, blocks), sequential", True, lambda: tick("sequential")),
             ("driver tick (read, teleop, write, blocks), concurrent", True, lambda: tick("concurrent")),
+            ("driver tick (read, teleop, write, blocks), multiplexed", True, lambda: tick("multiplexed")),
         ]
         rounds = 10
         per_round = max(1, cycles // rounds)
         times = {c[0]: [] for c in configs}
         cpu = dict.fromkeys(times, 0.0)
+        emu_cpu = dict.fromkeys(times, 0.0)
         clock = time.perf_counter
         for _label, on, call in configs:  # warm up every path
             lean(on)
@@ -174,15 +190,18 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
         for _ in range(rounds):
             for label, on, call in configs:
                 lean(on)
+                e0 = sum(e.cpu_s() for e in emus)
                 c0 = time.process_time()
                 for _ in range(per_round):
                     t0 = clock()
                     call()
                     times[label].append(clock() - t0)
                 cpu[label] += time.process_time() - c0
+                emu_cpu[label] += sum(e.cpu_s() for e in emus) - e0
         faults = bus_faults[0] + sum(p.counters["bus_faults"] for p in pairs)
         retries = sum(b.stats["retries"] for b in buses)
-        readers["concurrent"].close()
+        for reader in readers.values():
+            reader.close()
         driver.torque_off()
     finally:
         for b in buses:
@@ -196,10 +215,11 @@ def rig_rows(n_buses: int, cycles: int, wire_model: bool) -> list[list[object]]:
         t = np.array(times[label])
         med = float(np.median(t))
         rows.append([label, f"{med * 1e3:.3f}", f"{np.percentile(t, 10) * 1e3:.3f}",
-                     f"{cpu[label] / len(t) * 1e3:.3f}", f"{base / med:.2f}x", int((t > 1e-3).sum()),
+                     f"{cpu[label] / len(t) * 1e3:.3f}", f"{emu_cpu[label] / len(t) * 1e3:.3f}",
+                     f"{base / med:.2f}x", int((t > 1e-3).sum()),
                      "yes" if med <= 1e-3 else "no"])
     rows.append([f"(wire time of {n_buses} buses back to back: {wire_ms:.3f} ms; one bus alone "
-                 f"{wire_ms / n_buses:.3f} ms; bus faults {faults}, retries {retries})", *[""] * 6])
+                 f"{wire_ms / n_buses:.3f} ms; bus faults {faults}, retries {retries})", *[""] * 7])
     return rows
 
 
@@ -224,32 +244,35 @@ def run(args: argparse.Namespace) -> int:
                     m = _measure(emu.port, n, baud, fast, args.cycles, emu)
                 except BusFault as exc:  # the emulator missed its replies (a busy host): say so, go on
                     rows.append([f"{n} motors", f"{baud / 1e6:g}M", "fast" if fast else "plain", wb,
-                                 f"{wb * 10 / baud * 1e3:.3f}", "", f"bus fault: {str(exc)[:60]}", *[""] * 6])
+                                 f"{wb * 10 / baud * 1e3:.3f}", "", f"bus fault: {str(exc)[:60]}", *[""] * 7])
                     continue
                 wire_ms = wb * 10 / baud * 1e3
                 med_ms = m["median"] * 1e3
                 rows.append([
                     f"{n} motors", f"{baud / 1e6:g}M", "fast" if fast else "plain", wb, f"{wire_ms:.3f}",
                     f"{m['emu_wire'] * 1e3:.3f}", f"{med_ms:.3f}", f"{med_ms - wire_ms:.3f}",
-                    f"{m['cpu'] * 1e3:.3f}", f"{m['emu_busy'] * 1e3:.3f}", m["over_1ms"], m["retries"],
+                    f"{m['cpu'] * 1e3:.3f}", f"{m['emu_busy'] * 1e3:.3f}", f"{m['emu_cpu'] * 1e3:.3f}",
+                    m["over_1ms"], m["retries"],
                     "yes" if wire_ms <= 0.6 and med_ms < 1.0 else ("bus yes" if wire_ms <= 0.6 else "no")])
     print_table(
         "DYNAMIXEL read+write cycle (ms; median of measured cycles; 'wire' = bytes x 10 / baud)",
         ["config", "baud", "read", "B/cycle", "wire calc", "wire emu", "measured", "overhead", "host CPU",
-         "emu python", ">1ms", "retries", "1 kHz fits"], rows)
+         "emu python", "emu CPU", ">1ms", "retries", "1 kHz fits"], rows)
     print("overhead = measured - wire calc: host Python + dynamixel-sdk + pty hops + scheduling. host CPU = "
           "process CPU time per\ncycle of the bus side (the Python cost proper). The emulator's own Python "
-          "('emu python') runs inside the\nmodelled wire time. Target (DESIGN.md 10): wire calc "
+          "('emu python': decoding and answering\npackets) runs inside the modelled wire time; 'emu CPU' is "
+          "its whole process's CPU time per cycle (serving loop,\nsyscalls, physics), which a real bus's "
+          "motors do not take from the host. Target (DESIGN.md 10): wire calc "
           "<= 0.6 ms for 7 motors at 4 Mbps.\nThis VM is shared and freezes; quote medians.", flush=True)
     if args.rig_buses > 0:
-        rows = rig_rows(args.rig_buses, args.rig_cycles, not args.no_wire_model)
+        rows = rig_rows(args.rig_buses, args.rig_cycles, not args.no_wire_model, args.emulator_nice)
         print_table(
             f"whole rig: {args.rig_buses // 2} ALPHA-alpha pair(s), {args.rig_buses} buses x 7 motors "
-            "at 4 Mbps, "
+            f"at 4 Mbps (emulators at nice {args.emulator_nice:+d}), "
             f"{args.rig_cycles} cycles per row in 10 interleaved rounds (ms; target: read + write of all "
             "within 1 ms)",
-            ["cycle", "median", "p10", "host CPU", "vs SDK seq.", ">1ms", "1 kHz fits"], rows)
-        print("host CPU = this process's CPU time per cycle (all its threads). The emulators (one process "
-              "each) share this VM's\ncores with it; on a robot PC the motors cost no CPU. Compare rows "
-              "within this run.", flush=True)
+            ["cycle", "median", "p10", "host CPU", "emus CPU", "vs SDK seq.", ">1ms", "1 kHz fits"], rows)
+        print("host CPU = this process's CPU time per cycle (all its threads); emus CPU = the emulators' "
+              "processes together, per\ncycle. They share this VM's cores with the host under test; on a "
+              "robot PC the motors cost no CPU. Compare rows\nwithin this run.", flush=True)
     return 0

@@ -1,19 +1,24 @@
 """Run a DxlEmulator in a child process, so its Python work does not share the GIL with the bus under test
-(the benchmark), and talk to it through a pipe: `emu.call("register", 3, "Torque_Enable")`, `emu.stats()`."""
+(the benchmark), and talk to it through a pipe: `emu.call("register", 3, "Torque_Enable")`, `emu.stats()`,
+`emu.cpu_s()`."""
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
 import multiprocessing as mp
+import os
+import time
 from collections.abc import Iterable
 from multiprocessing.connection import Connection
 from typing import Any
 
 
-def _child(conn: Connection, ids: list[int], kwargs: dict[str, Any]) -> None:
+def _child(conn: Connection, ids: list[int], kwargs: dict[str, Any], nice: int) -> None:
     from .emulator import DxlEmulator
 
+    if nice:
+        os.nice(nice)  # before the serving thread starts: threads inherit it
     emu = DxlEmulator(ids, **kwargs).start()
     conn.send(emu.port)
     try:
@@ -25,6 +30,8 @@ def _child(conn: Connection, ids: list[int], kwargs: dict[str, Any]) -> None:
             try:
                 if name == "stats":
                     conn.send(("ok", dataclasses.asdict(emu.stats)))
+                elif name == "cpu_s":  # this process's CPU time (all threads): what the emulator costs a host
+                    conn.send(("ok", time.process_time()))
                 else:
                     conn.send(("ok", getattr(emu, name)(*args)))
             except Exception as e:  # report, keep serving
@@ -39,10 +46,12 @@ class EmulatorProcess:
     """`with EmulatorProcess([1, 2, 3], baud=4_000_000, wire_timing=True) as emu: DynamixelBus(emu.port,
     ...)`"""
 
-    def __init__(self, ids: Iterable[int], **kwargs: Any) -> None:
+    def __init__(self, ids: Iterable[int], *, nice: int = 0, **kwargs: Any) -> None:
+        """kwargs: DxlEmulator's. nice: the child's niceness increment; a benchmark gives the host under test
+        the CPU first, as motors on a real bus never take it from the host."""
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_child, args=(child, list(ids), kwargs), daemon=True,
+        self._proc = ctx.Process(target=_child, args=(child, list(ids), kwargs, nice), daemon=True,
                                  name="dxl-emulator")
         self._proc.start()
         if not self._conn.poll(30.0):
@@ -59,6 +68,10 @@ class EmulatorProcess:
 
     def stats(self) -> dict[str, Any]:
         return self.call("stats")
+
+    def cpu_s(self) -> float:
+        """CPU seconds the emulator's process has used so far (its serving thread and everything else)."""
+        return self.call("cpu_s")
 
     def close(self) -> None:
         if self._proc.is_alive():
