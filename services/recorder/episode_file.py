@@ -1,10 +1,10 @@
 """One episode's MCAP file: crash-safe chunking, a temp name until finished, and disk errors as one exception.
 
 Crash safety (DESIGN.md §11: a kill loses at most the last second, the file stays readable):
-* The mcap Writer keeps the open chunk in memory. `maybe_flush()` closes it and writes it through every
-  `flush_interval_s` (0.25 s by default) or when it reaches `chunk_size` bytes, so at most that much is
-  only in memory. A closed chunk is a complete record on disk; NonSeekingReader recovers every one of them
-  from a file whose footer was never written.
+* The writer (mcap_writer.py) keeps the open chunk in memory. `maybe_flush()` closes it and writes it
+  through every `flush_interval_s` (0.25 s by default) or when it reaches `chunk_size` bytes, so at most
+  that much is only in memory. A closed chunk is a complete record on disk; NonSeekingReader recovers
+  every one of them from a file whose footer was never written.
 * Writes go straight to the OS (no Python buffer) through `_Sink`: after a chunk is written, a kill -9 of the
   process cannot lose it (the kernel owns it). `fsync_interval_s` additionally forces it to the device
   (power loss); off by default because an fsync on a busy disk can stall the writer thread for a long time.
@@ -25,9 +25,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from mcap.writer import CompressionType, Writer
+from .mcap_writer import ChunkedMcapWriter
 
-COMPRESSIONS = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+COMPRESSIONS = ("none", "lz4", "zstd")
 TMP_SUFFIX = ".mcap.tmp"
 PROFILE = "biact"  # MCAP header profile: tools can tell a biact episode from any other MCAP
 
@@ -46,10 +46,10 @@ class EpisodeWriteError(OSError):
 
 
 class _Sink:
-    """Unbuffered file object for mcap.Writer: every write goes to the kernel at once, tell() is tracked here.
+    """Unbuffered file object for the MCAP writer: every write goes to the kernel at once, tell() is tracked
+    here.
 
-    Not an io.RawIOBase on purpose: the Writer would wrap one in a BufferedWriter, which delays writes and
-    moves ENOSPC to some later flush."""
+    Unbuffered on purpose: a buffer would delay writes and move ENOSPC to some later flush."""
 
     def __init__(self, path: Path) -> None:
         self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
@@ -100,10 +100,8 @@ class EpisodeFile:
         self._dirty = False
         try:
             self._sink = _Sink(self.tmp_path)
-            self._writer = Writer(
-                self._sink,  # type: ignore[arg-type]  (duck-typed stream)
-                chunk_size=options.chunk_size,
-                compression=COMPRESSIONS[options.compression],
+            self._writer = ChunkedMcapWriter(
+                self._sink, chunk_size=options.chunk_size, compression=options.compression
             )
             self._writer.start(profile=PROFILE, library="biact-recorder")
         except OSError as exc:
@@ -159,6 +157,19 @@ class EpisodeFile:
         self.messages += 1
         self._dirty = True
 
+    def add_parts(
+        self, channel_id: int, log_time: int, parts: tuple[bytes | memoryview, ...], publish_time: int,
+        sequence: int
+    ) -> None:
+        """One message whose payload is `parts` back to back (a frame's framing around its JPEG), copied once
+        into the chunk instead of joined first."""
+        try:
+            self._writer.add_message_parts(channel_id, log_time, parts, publish_time, sequence & 0xFFFFFFFF)
+        except OSError as exc:
+            raise EpisodeWriteError(self.tmp_path, exc) from exc
+        self.messages += 1
+        self._dirty = True
+
     def metadata(self, name: str, data: dict[str, str]) -> None:
         try:
             self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
@@ -198,6 +209,7 @@ class EpisodeFile:
         """Write the summary and footer, fsync, and rename to the final name. Returns the final path."""
         try:
             self._writer.finish()
+            self._writer.release()
             self._sink.fsync()
             self._sink.close()
             os.replace(self.tmp_path, self.final_path)
@@ -211,6 +223,7 @@ class EpisodeFile:
         """Stop writing without a summary: after a write error (keep the readable .tmp) or a discard
         (delete)."""
         self._sink.close()
+        self._writer.release()
         if delete:
             with contextlib.suppress(FileNotFoundError):
                 self.tmp_path.unlink()
