@@ -194,11 +194,18 @@ def _image_fields(frame_id: str, fmt: str) -> tuple[bytes, bytes]:
     return field_bytes(4, frame_id.encode()), field_bytes(3, fmt.encode())
 
 
-def compressed_image(t_ns: int, frame_id: str, data: bytes | memoryview, fmt: str) -> bytes:
-    """Protobuf bytes of foxglove.CompressedImage. `data` is copied once, into the result. Per frame this
-    is one varint and one join (the recorder stores every frame this way)."""
+def compressed_image_parts(
+    t_ns: int, frame_id: str, data: bytes | memoryview, fmt: str
+) -> tuple[bytes, bytes | memoryview, bytes]:
+    """foxglove.CompressedImage as (framing before the image, the image itself, framing after it): a writer
+    that takes parts (the recorder's) copies the image once, straight into its chunk."""
     frame_field, format_field = _image_fields(frame_id, fmt)
-    return b"".join((_stamp_field(t_ns), frame_field, b"\x12", varint(len(data)), data, format_field))
+    return b"".join((_stamp_field(t_ns), frame_field, b"\x12", varint(len(data)))), data, format_field
+
+
+def compressed_image(t_ns: int, frame_id: str, data: bytes | memoryview, fmt: str) -> bytes:
+    """Protobuf bytes of foxglove.CompressedImage. `data` is copied once, into the result."""
+    return b"".join(compressed_image_parts(t_ns, frame_id, data, fmt))
 
 
 def parse_compressed_image(buf: bytes | memoryview) -> dict[str, object]:
@@ -376,6 +383,7 @@ __all__ = [
     "SIGNAL_FIELDS",
     "JointSampleEncoder",
     "compressed_image",
+    "compressed_image_parts",
     "field_bytes",
     "field_names",
     "field_varint",

@@ -20,7 +20,12 @@ from __future__ import annotations
 from typing import Any
 
 from common.errors import MessageError
-from common.foxglove_wire import COMPRESSED_IMAGE_SCHEMA, compressed_image, parse_compressed_image
+from common.foxglove_wire import (
+    COMPRESSED_IMAGE_SCHEMA,
+    compressed_image,
+    compressed_image_parts,
+    parse_compressed_image,
+)
 from common.messages import CameraFrame, check, decode
 
 FRAME_CHANNEL_ENCODING = "protobuf"
@@ -44,6 +49,12 @@ def frame_channel_metadata(frame: CameraFrame) -> dict[str, str]:
 def frame_record(frame: CameraFrame) -> bytes:
     """The stored-once record of a JPEG/PNG frame: a foxglove.CompressedImage, frame_id = camera name."""
     return compressed_image(frame.t_ns, frame.camera, frame.data, frame.encoding)
+
+
+def frame_record_parts(frame: CameraFrame) -> tuple[bytes, bytes | memoryview, bytes]:
+    """frame_record(frame) as three parts back to back (framing, image, framing), for a writer that copies
+    the image once into its chunk instead of joining it first."""
+    return compressed_image_parts(frame.t_ns, frame.camera, frame.data, frame.encoding)
 
 
 def is_record_channel(channel: Any) -> bool:
@@ -109,6 +120,7 @@ __all__ = [
     "frame_channel_metadata",
     "frame_from_record",
     "frame_record",
+    "frame_record_parts",
     "is_record_channel",
     "record_schema",
     "recorded_message",

@@ -62,6 +62,8 @@ from typing import Any
 from common import keys, recorded
 from common.errors import MessageError
 from common.messages import CameraFrame, EpisodeEvent, JointStateBlock, decode
+from common.messages.frame_fast import fast_frame
+from common.messages.frame_fast import learn as learn_frame
 from common.ratelog import RateLimitedLog
 
 from . import foxglove
@@ -351,13 +353,19 @@ class Recorder:
         if kind is None:
             self.counters["not_recorded"] += 1
             return
-        try:
-            msg = decode(data)
-        except MessageError as exc:
-            self.counters["invalid"] += 1
-            self.last_error = f"{key}: {exc}"
-            self._warn(key, f"invalid message dropped: {exc}")
-            return
+        # A camera frame in a layout already accepted once needs only seq and t_ns checked, and its image
+        # stays a view of the received bytes (common/messages/frame_fast.py); anything else decodes in full.
+        msg = fast_frame(data) if kind == "camera" else None
+        if msg is None:
+            try:
+                msg = decode(data)
+            except MessageError as exc:
+                self.counters["invalid"] += 1
+                self.last_error = f"{key}: {exc}"
+                self._warn(key, f"invalid message dropped: {exc}")
+                return
+            if kind == "camera" and type(msg) is CameraFrame:
+                learn_frame(data, msg)
         reason = keys.misplaced(key, msg)
         if reason is not None:
             self.counters["misplaced"] += 1
@@ -456,7 +464,7 @@ class Recorder:
                 cache_key=f"{key}#{msg.encoding}:{msg.width}x{msg.height}",
             )
             ep.frame_channels[key] = (shape, cid)
-        f.add(cid, recv_ns, recorded.frame_record(msg), msg.t_ns, msg.seq)
+        f.add_parts(cid, recv_ns, recorded.frame_record_parts(msg), msg.t_ns, msg.seq)
 
     def _foxglove_image_copy(self, ep: _Episode, msg: CameraFrame, recv_ns: int) -> None:
         """The older layout's second copy of a JPEG/PNG frame, next to the msgpack record."""
