@@ -5,8 +5,8 @@ Why not mcap.Writer: its chunk is a BytesIO that a message reaches through a Mes
 writes, and a closed chunk is copied twice more (getvalue, then into the Chunk record's own BytesIO) before
 the file gets it. At camera rates those copies and Python steps were most of the recorder's writer cost.
 Here a message is one struct.pack_into of its 31-byte header plus one slice copy of its payload into a
-reused chunk buffer; the chunk's CRC is taken over that buffer as each message lands (while it is still in
-cache), and a closed chunk goes to the sink as a memoryview of the buffer, without another copy. A payload
+reused chunk buffer, and a closed chunk gets its CRC and goes to the sink as a memoryview of the buffer,
+without another copy. A payload
 may be given in parts (`add_message_parts`): a camera frame's CompressedImage is its framing around a view
 of the received JPEG, never joined into one bytes object first.
 
@@ -83,7 +83,6 @@ class ChunkedMcapWriter:
         self._buf = bytearray(self._chunk_size + (1 << 20))
         self._view = memoryview(self._buf)
         self._pos = 0  # bytes of records in the open chunk
-        self._crc = 0  # running CRC32 of those bytes
         self._n = 0  # messages in the open chunk
         self._start = self._end = 0  # their log-time range
         self._index: dict[int, array] = {}  # channel id -> (log time, offset in chunk) pairs
@@ -174,7 +173,6 @@ class ChunkedMcapWriter:
 
     def _landed(self, channel_id: int, log_time: int, pos: int, size: int) -> None:
         end = pos + size
-        self._crc = zlib.crc32(self._view[pos:end], self._crc)
         self._pos = end
         idx = self._index.get(channel_id)
         if idx is None:
@@ -199,7 +197,6 @@ class ChunkedMcapWriter:
         data = rb.end()
         pos = self._reserve(len(data))
         self._view[pos : pos + len(data)] = data
-        self._crc = zlib.crc32(data, self._crc)
         self._pos = pos + len(data)
 
     def flush(self) -> None:
@@ -207,10 +204,13 @@ class ChunkedMcapWriter:
         if self._n == 0:
             return
         records = self._view[: self._pos]
+        # One CRC call per chunk, not per message: zlib releases the GIL for each call, and every release
+        # lets Zenoh's receive thread take it, after which this thread may wait a switch interval for it.
+        crc = zlib.crc32(records)
         body = records if self._compress is None else self._compress(bytes(records))
         comp = self._compression.encode()
         length = 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + len(body)
-        head = (_CHUNK_HEAD.pack(Opcode.CHUNK, length, self._start, self._end, self._pos, self._crc)
+        head = (_CHUNK_HEAD.pack(Opcode.CHUNK, length, self._start, self._end, self._pos, crc)
                 + _U32.pack(len(comp)) + comp + _U64.pack(len(body)))
         chunk_start = self._sink.tell()
         self._sink.write(head)
@@ -238,7 +238,7 @@ class ChunkedMcapWriter:
             self._first, self._last = min(self._first, self._start), max(self._last, self._end)
         self._messages += self._n
         self._chunks += 1
-        self._pos = self._crc = self._n = 0
+        self._pos = self._n = 0
         self._index = {}
 
     # ------------------------------------------------------------------------------------------ summary
