@@ -9,6 +9,10 @@ flush_interval_s = 0.25        # a chunk closes at least this often: bounds what
 fsync_interval_s = 0.0         # > 0 also forces data to the device this often (power loss); 0 = off
 queue_max_bytes = 268435456    # receive -> writer hand-off; beyond it messages drop (counted, logged)
 queue_max_items = 20000
+gil_switch_interval_s = 0.0005 # the recorder process's GIL switch interval (sys.setswitchinterval); 0 =
+                               # Python's default. Zenoh's receive thread and the writer share the GIL: at
+                               # the default a writer that released it for a write can wait that long to
+                               # get it back while samples keep arriving, and the queue fills
 camera_storage = "foxglove"    # JPEG/PNG frames: "foxglove" = stored once as foxglove.CompressedImage
                                # (Foxglove shows it, our readers rebuild the CameraFrame); "msgpack" = the
                                # bytes as received, no image view; "both" = the older layout, both copies
@@ -47,6 +51,7 @@ class RecorderConfig:
     fsync_interval_s: float = 0.0
     queue_max_bytes: int = 256 * 1024 * 1024
     queue_max_items: int = 20000
+    gil_switch_interval_s: float = 0.0005
     camera_storage: str = "foxglove"
     foxglove_image_hz: float = 0.0
     foxglove_joint_hz: float = 100.0
@@ -81,6 +86,9 @@ class RecorderConfig:
             raise ValueError(f"queue_max_bytes: {self.queue_max_bytes} (allowed: >= 1 MiB)")
         if self.queue_max_items < 16:
             raise ValueError(f"queue_max_items: {self.queue_max_items} (allowed: >= 16)")
+        if self.gil_switch_interval_s != 0 and not 1e-5 <= self.gil_switch_interval_s <= 0.1:
+            raise ValueError(f"gil_switch_interval_s: {self.gil_switch_interval_s} (allowed: 0 = Python's "
+                             "default, or 0.00001 .. 0.1 s)")
         if self.camera_storage not in CAMERA_STORAGE:
             allowed = ", ".join(CAMERA_STORAGE)
             raise ValueError(f"camera_storage: unknown value {self.camera_storage!r} (allowed: {allowed})")

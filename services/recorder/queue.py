@@ -28,13 +28,16 @@ class BoundedQueue:
             if len(self._items) >= self.max_items or self._bytes + nbytes > self.max_bytes:
                 self.dropped += 1
                 return False
-            self._items.append((item, nbytes))
+            items = self._items
+            items.append((item, nbytes))
             self._bytes += nbytes
-            if len(self._items) > self.high_water_items:
-                self.high_water_items = len(self._items)
+            n = len(items)
+            if n > self.high_water_items:
+                self.high_water_items = n
             if self._bytes > self.high_water_bytes:
                 self.high_water_bytes = self._bytes
-            self._cond.notify()
+            if n == 1:  # the reader waits only on an empty queue (under this lock): wake it only then
+                self._cond.notify()
             return True
 
     def get_batch(self, timeout: float, max_items: int = 256) -> list[Any]:

@@ -241,6 +241,8 @@ class Recorder:
     # ------------------------------------------------------------------------------------------ thread
     # control
     def start(self) -> None:
+        if self.cfg.gil_switch_interval_s > 0:  # process-wide: this process's job is recording (config.py)
+            sys.setswitchinterval(self.cfg.gil_switch_interval_s)
         self.recover_orphans()
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._thread.start()
