@@ -348,6 +348,11 @@ class JointSampleEncoder:
             view[i // s, i % s] = a[row]
         return b"".join((_stamp_field(t_ns), b"\x10", varint(tick), self._mode_field(mode), self._scratch))
 
+    def encode_values(self, t_ns: int, tick: int, mode: str, values: np.ndarray) -> bytes:
+        """One sample from one float64 [2, S, J] array (leader, follower; signals in order)."""
+        self._scratch_view[...] = values
+        return b"".join((_stamp_field(t_ns), b"\x10", varint(tick), self._mode_field(mode), self._scratch))
+
     def _mode_field(self, mode: str) -> bytes:
         f = self._modes.get(mode)
         if f is None:

@@ -223,6 +223,15 @@ class _WireArmSignals(ArmSignals):
         return arr
 
 
+def wire_side(side: ArmSignals) -> tuple[bytes, dict[str, int], tuple[int, int]] | None:
+    """(message bytes, {signal: byte offset}, shape) of a side decoded by the fixed-layout path, whose
+    signals are still where they arrived; None for any other ArmSignals."""
+    if type(side) is not _WireArmSignals:
+        return None
+    offsets, shape = side._side
+    return side._buf, offsets, shape
+
+
 _PLAIN_SIGNALS = (ArmSignals, _WireArmSignals)
 _new = object.__new__
 

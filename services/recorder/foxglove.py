@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 from common.foxglove_wire import (
     COMPRESSED_IMAGE_SCHEMA,
     JointSampleEncoder,
@@ -25,6 +27,9 @@ from common.foxglove_wire import (
     parse_compressed_image,
 )
 from common.messages import JointStateBlock
+from common.messages.state_fast import wire_side
+
+_F8 = np.dtype("<f8")
 
 JOINT_SIGNALS = ("pos", "vel", "tau", "i_cmd", "i_meas")
 
@@ -89,6 +94,7 @@ class JointViews:
     def __init__(self, hz: float, signals: tuple[str, ...] = JOINT_SIGNALS) -> None:
         self.hz, self.signals = hz, signals
         self._encoders: dict[tuple[str, ...], JointSampleEncoder] = {}
+        self._layouts: dict[tuple[int, int], tuple] = {}
 
     def encoder(self, joints: list[str]) -> JointSampleEncoder:
         key = tuple(joints)
@@ -103,11 +109,53 @@ class JointViews:
         first = (-msg.first_tick) % stride
         if first >= msg.n:
             return []
-        arrays = [getattr(side, s) for side in (msg.leader, msg.follower) for s in self.signals]
         enc = self.encoder(msg.joints)
         t0, dt, tick0, mode = msg.t_ns, msg.dt_ns, msg.first_tick, msg.mode
+        wire = self._wire_layout(msg)
+        if wire is not None:  # one strided view of the received bytes per sample, no array per signal
+            buf, base, strides, shape = wire
+            row = shape[2] * 8
+            return [(t0 + i * dt, tick0 + i, enc.encode_values(
+                        t0 + i * dt, tick0 + i, mode, np.ndarray(shape, _F8, buf, base + i * row, strides)))
+                    for i in range(first, msg.n, stride)]
+        arrays = [getattr(side, s) for side in (msg.leader, msg.follower) for s in self.signals]
         return [(t0 + i * dt, tick0 + i, enc.encode_row(t0 + i * dt, tick0 + i, mode, arrays, i))
                 for i in range(first, msg.n, stride)]
+
+    def _wire_layout(self, msg: JointStateBlock) -> tuple[bytes, int, tuple[int, int, int], tuple] | None:
+        """(message bytes, offset of leader's first signal, strides, shape) when both sides of a block decoded
+        by the fixed-layout path are views into one message with the view's signals evenly spaced (the
+        default pos, vel, tau are): then row i of all of them is one [2, S, J] strided view. Else None."""
+        lead, follow = wire_side(msg.leader), wire_side(msg.follower)
+        if lead is None or follow is None or lead[0] is not follow[0]:
+            return None
+        buf, lo, shape = lead
+        _, fo, fshape = follow
+        # Keyed on the layout's own offset dicts (long-lived, one per layout), held in the entry so their ids
+        # cannot be reused while it exists.
+        entry = self._layouts.get((id(lo), id(fo)))
+        if entry is None or entry[0] is not lo or entry[1] is not fo:
+            key = (tuple(lo[s] for s in self.signals), tuple(fo[s] for s in self.signals), shape, fshape)
+            if len(self._layouts) >= 256:  # a rig has a few layouts; new names only cost recomputing
+                self._layouts.clear()
+            entry = self._layouts[(id(lo), id(fo))] = (lo, fo, _even_layout(key))
+        layout = entry[2]
+        return None if layout is None else (buf, *layout)
+
+
+def _even_layout(key: tuple) -> tuple[int, tuple[int, int, int], tuple[int, int, int]] | None:
+    """(base offset, strides, shape) of the [2, S, J] row view, if the signals' offsets allow one."""
+    lo, fo, shape, fshape = key
+    if shape != fshape or len(shape) != 2:
+        return None
+    s = len(lo)
+    step = lo[1] - lo[0] if s > 1 else 8
+    if step <= 0 or any(b - a != step for side in (lo, fo) for a, b in zip(side, side[1:], strict=False)):
+        return None
+    side_step = fo[0] - lo[0]
+    if side_step <= 0:
+        return None
+    return lo[0], (side_step, step, 8), (2, s, shape[1])
 
 
 __all__ = [

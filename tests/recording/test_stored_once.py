@@ -178,3 +178,26 @@ def test_a_broken_stored_frame_is_counted_invalid_not_fatal(tmp_path, jpeg, bloc
     Msg.data = b"\xff\xff"
     with pytest.raises(MessageError, match="CompressedImage"):
         frame_from_record(Ch, Msg)
+
+
+@pytest.mark.parametrize("signals", [("pos", "vel", "tau"), ("tau",), JOINT_SIGNALS, ("vel", "i_meas")])
+@pytest.mark.parametrize("first_tick", [0, 5_003, 7])
+def test_joint_views_of_received_bytes_equal_those_of_decoded_arrays(block_factory, signals, first_tick):
+    # A block decoded by the fixed-layout path is viewed straight from its bytes where its signals are evenly
+    # spaced; every message must equal the one built from plain arrays (the generic decoder's).
+    from common.messages import decode
+    from common.messages.codec import decode_generic
+    from common.messages.state_fast import wire_side
+
+    block = block_factory(RIG, "left", 0, first_tick)
+    for side in (block.leader, block.follower):  # contiguous arrays: what a driver sends (fixed layout)
+        for s in JOINT_SIGNALS:
+            setattr(side, s, np.ascontiguousarray(getattr(side, s)))
+    block.leader.tau = np.linspace(-3, 3, block.leader.tau.size).reshape(block.leader.tau.shape)
+    data = encode(block)
+    decode(data)  # the first block of a layout decodes the generic way and teaches the fixed-layout path
+    wire, plain = decode(data), decode_generic(data)
+    assert wire_side(wire.leader) is not None and wire_side(plain.leader) is None
+    for hz in (100.0, 1000.0, 333.0):
+        got, want = JointViews(hz, signals).samples(wire), JointViews(hz, signals).samples(plain)
+        assert got == want and len(got) >= 1
