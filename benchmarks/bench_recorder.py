@@ -8,7 +8,8 @@ the nominal rate, so every stream stays realistic.
 1. CPU per message, in-process on pre-encoded messages: the recorder's writer path (decode, MCAP write,
    Foxglove views) for each camera storage layout, against mcap.Writer.add_message alone: "foxglove" stores
    each frame once as foxglove.CompressedImage (the default), "both" is the older layout (msgpack as received
-   plus a Foxglove copy), "msgpack" keeps no image view.
+   plus a Foxglove copy), "msgpack" keeps no image view. The recorder writes with its own MCAP writer
+   (services/recorder/mcap_writer.py); its row alone shows how much of the recorder's figure that is.
 2. End to end over real Zenoh: a publisher subprocess streams the load for --duration s (default 60) at 1x,
 then
    --step-duration s at each higher multiple until one loses a message or cannot be delivered at >= 95 % of
@@ -176,6 +177,29 @@ def cpu_bare(msgs: list[tuple[str, bytes]], out: Path) -> tuple[float, float]:
                 w.flush()
         cpu = time.process_time() - t
         w.finish()
+    size = path.stat().st_size
+    path.unlink()
+    return cpu / len(msgs) * 1e6, size / 1e6
+
+
+def cpu_episode_file(msgs: list[tuple[str, bytes]], out: Path) -> tuple[float, float]:
+    """Same messages through the recorder's own writer alone (EpisodeFile.add, services/recorder/
+    mcap_writer.py; same chunking and flushes as cpu_bare, no decode, no views): how much of the recorder's
+    figure is the writer it uses rather than mcap.Writer."""
+    from services.recorder.episode_file import EpisodeFile, FileOptions
+
+    f = EpisodeFile(out / "own.mcap", FileOptions(chunk_size=4 * 1024 * 1024, flush_interval_s=0.0))
+    chans: dict[str, int] = {}
+    t = time.process_time()
+    for i, (key, data) in enumerate(msgs):
+        cid = chans.get(key)
+        if cid is None:
+            cid = chans[key] = f.channel(key, "msgpack")
+        f.add(cid, i, data, i, i)
+        if i % 150 == 0:
+            f.flush()
+    cpu = time.process_time() - t
+    path = f.finish()
     size = path.stat().st_size
     path.unlink()
     return cpu / len(msgs) * 1e6, size / 1e6
@@ -373,6 +397,7 @@ def run(args: argparse.Namespace) -> int:
 
     paths = (
         ("bare mcap.Writer.add_message", lambda: cpu_bare(msgs, scratch)),
+        ("the recorder's own MCAP writer alone", lambda: cpu_episode_file(msgs, scratch)),
         ("recorder, msgpack frames, no views", recorder("msgpack", False)),
         ("recorder, older layout: msgpack + Foxglove copy", recorder("both", True)),
         ("recorder, frames stored once (default)", recorder("foxglove", True)),
