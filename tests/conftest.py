@@ -6,11 +6,15 @@
                                     the first process listens, every other one connects to it
 - zenoh_pair -> (a, b)              two connected sessions, a listens and b connects; closed after the test
 - wait_for(pred, timeout=5.0)       poll pred() until true; returns the last value (falsy on timeout)
+- die_with_test                     preexec_fn for a service process a test starts (SIGTERM when it dies)
 """
 
 from __future__ import annotations
 
+import ctypes
+import signal
 import socket
+import sys
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -19,6 +23,15 @@ import pytest
 
 from common import keys
 from common.transport import TransportConfig, open_session, query_status
+
+
+def die_with_test() -> None:
+    """preexec_fn for a service process a test starts: the kernel sends it SIGTERM (a clean stop, torque off)
+    when the test process dies. A killed or timed-out pytest otherwise leaves 1 kHz arm drivers running for
+    good, each keeping a fifth of a core busy and every later timing on the host off."""
+    if sys.platform.startswith("linux"):
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
 
 
 def _free_port() -> int:

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from common.transport import TransportConfig, open_session
+from tests.conftest import die_with_test
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -68,6 +69,7 @@ class DriverProcess:
             stdout=self.log,
             stderr=subprocess.STDOUT,
             env=dict(os.environ, PYTHONUNBUFFERED="1"),
+            preexec_fn=die_with_test,
         )
 
     def output(self) -> str:

@@ -25,6 +25,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import die_with_test
+
 REPO = Path(__file__).resolve().parents[2]
 ALL_ROLES_CERTS = ("router", "arm_driver", "policy", "operator", "recorder", "camera")
 
@@ -101,6 +103,7 @@ class LiveUp:
     def __init__(self, argv: list[str], env: dict[str, str] | None = None) -> None:
         self.proc = subprocess.Popen(
             argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+            preexec_fn=die_with_test,
             env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
         )
         self.lines: list[str] = []

@@ -27,6 +27,7 @@ import pytest
 from common import keys
 from common.messages import ArmSignals, CameraFrame, JointStateBlock
 from common.transport import TypedPublisher
+from tests.conftest import die_with_test
 
 REPO = Path(__file__).resolve().parents[2]
 JOINTS = ["j1", "j2", "j3", "j4", "gripper"]
@@ -188,7 +189,8 @@ def recorder_proc() -> Iterator[Callable[..., subprocess.Popen]]:
             f"tcp/127.0.0.1:{port}",
             *extra,
         ]
-        p = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+        p = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
+                             preexec_fn=die_with_test)
         p.log_path = log.name  # type: ignore[attr-defined]
         procs.append(p)
         return p
