@@ -234,12 +234,14 @@ static void limiter_enforce(Kernel *k, double *desired) {
     const double margin = k->wall_margin, inv_band = k->inv_band;
     const int n = k->n, np_ = k->n_planes;
     unsigned char need[128];
+    int any_need = 0;
     /* over-speed fade of the joints that need the full path */
     for (int x = 0; x < 2 * n; x++) {
         const double v = k->vel[x], c = k->pos[x] - k->lim_mid[x];
         const double d = k->lim_half[x] - fabs(c); /* distance to the nearest hard limit */
         const double ov = fabs(v) - k->vel_limit[x];
         need[x] = np_max(np_max(v * v - (d - k->lim_reserve[x]) * k->two_a_brake[x], ov), margin - d) > 0.0;
+        any_need |= need[x];
         if (!need[x]) continue;
         /* over-speed: the law's push along the motion fades out past vel_limit */
         const double keep = np_min(np_max(ov * inv_band, 0.0), 1.0);
@@ -307,7 +309,7 @@ static void limiter_enforce(Kernel *k, double *desired) {
     }
     /* coupled fade (limits.py "Coupled joints"): each joint's braking envelope fades its group's pushes in its
      * braking direction, before the joint walls so that a joint's own wall and braking are never faded */
-    if (k->has_coupling) {
+    if (k->has_coupling && any_need) { /* no joint braking: every fade is zero */
         double up[128], dn[128];
         for (int x = 0; x < 2 * n; x++) {
             up[x] = dn[x] = 0.0;
