@@ -254,16 +254,7 @@ class JointLimiter:
         np.multiply(pen, -1.0 / self.margin, out=keep)
         keep += 1.0
         np.maximum(keep, 0.0, out=keep)
-        # braking envelope: over = clip((s*vel - sqrt(2*a_b*max(d - reserve, 0))) / band, 0, 1)
-        np.subtract(d, self.reserve, out=t)
-        np.maximum(t, 0.0, out=t)
-        t *= self.two_a_brake
-        np.sqrt(t, out=t)
-        np.multiply(s, vel, out=over)
-        over -= t
-        over *= self.inv_band
-        np.maximum(over, 0.0, out=over)
-        np.minimum(over, 1.0, out=over)
+        self._envelope(s, vel, over)
         np.copyto(self.braking, over)
         np.subtract(1.0, over, out=t)
         keep *= t
@@ -359,13 +350,11 @@ class JointLimiter:
             t *= over_k
             desired -= t
 
-    def _coupled_fade(self, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray) -> None:
-        """Each joint's braking envelope (`over`, computed as the joint walls below compute it) fades the
-        pushes of its coupled group in its braking direction (module docstring, "Coupled joints")."""
-        s, t, over, d = self._s, self._t, self._over, self._d
-        np.subtract(pos, self.mid, out=t)
-        np.sign(t, out=s)
-        np.subtract(d, self.reserve, out=t)
+    def _envelope(self, s: np.ndarray, vel: np.ndarray, over: np.ndarray) -> np.ndarray:
+        """The braking envelope into `over`: clip((s*vel - sqrt(2*a_b*max(d - reserve, 0))) / band, 0, 1),
+        with this tick's distances d (uses the scratch buffer _t)."""
+        t = self._t
+        np.subtract(self._d, self.reserve, out=t)
         np.maximum(t, 0.0, out=t)
         t *= self.two_a_brake
         np.sqrt(t, out=t)
@@ -374,6 +363,15 @@ class JointLimiter:
         over *= self.inv_band
         np.maximum(over, 0.0, out=over)
         np.minimum(over, 1.0, out=over)
+        return over
+
+    def _coupled_fade(self, pos: np.ndarray, vel: np.ndarray, desired: np.ndarray) -> None:
+        """Each joint's braking envelope (`over`, computed as the joint walls below compute it) fades the
+        pushes of its coupled group in its braking direction (module docstring, "Coupled joints")."""
+        s, t, over = self._s, self._t, self._over
+        np.subtract(pos, self.mid, out=t)
+        np.sign(t, out=s)
+        self._envelope(s, vel, over)
         up, dn, fup, fdn = self._cbrake_up, self._cbrake_dn, self._cfade_up, self._cfade_dn
         np.negative(s, out=up)  # nearest limit below (s = -1): the brake pushes up
         np.maximum(up, 0.0, out=up)
