@@ -49,10 +49,28 @@ def wire_bytes(n: int, fast: bool) -> int:
     return request + reply + write
 
 
+def baud_rates(text: str) -> list[int]:
+    """A comma-separated list of baud rates, each in bit/s or with a k/M suffix: "57600,1M,4M"."""
+    rates = []
+    for item in text.split(","):
+        item = item.strip()
+        scale = {"k": 1_000, "m": 1_000_000}.get(item[-1:].lower(), 1)
+        try:
+            value = float(item[:-1] if scale != 1 else item) * scale
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"baud rate {item!r}: expected bit/s (4000000) or with a k/M suffix (57.6k, 4M)") from None
+        if value <= 0 or value != int(value):
+            raise argparse.ArgumentTypeError(f"baud rate {item!r}: expected a positive whole number of bit/s")
+        rates.append(int(value))
+    return rates
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cycles", type=int, default=2000, help="measured cycles per configuration")
     parser.add_argument("--motors", default="5,7", help="motor counts to test (default 5,7)")
-    parser.add_argument("--bauds", default="1000000,3000000,4000000", help="baud rates (default 1M,3M,4M)")
+    parser.add_argument("--bauds", type=baud_rates, default=[1_000_000, 3_000_000, 4_000_000],
+                        help="baud rates, bit/s or with a k/M suffix (default 1M,3M,4M)")
     parser.add_argument("--no-wire-model", action="store_true",
                         help="let the emulator answer at once (shows the pure software cost)")
     parser.add_argument("--rig-buses", type=int, default=4,
@@ -228,7 +246,7 @@ def run(args: argparse.Namespace) -> int:
     from sim.dynamixel.process import EmulatorProcess
 
     counts = [int(x) for x in args.motors.split(",")]
-    bauds = [int(x) for x in args.bauds.split(",")]
+    bauds = list(args.bauds)
     rows: list[list[object]] = []
     configs = [(b, n, True) for b in bauds for n in counts]
     configs.append((bauds[-1], max(counts), False))  # plain sync read, for comparison

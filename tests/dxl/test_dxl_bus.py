@@ -278,3 +278,15 @@ def test_late_status_of_an_earlier_request_is_not_taken_as_the_answer(emulator, 
     emulator.move_by_hand(3, 0.7)
     pos, _, _ = _read(bus)
     assert abs(pos[2] - 0.7) < 2 * xm430.RAD_PER_COUNT
+
+
+def test_bench_dxl_takes_baud_rates_as_its_help_spells_them() -> None:
+    import argparse
+
+    from benchmarks.bench_dxl import baud_rates
+
+    assert baud_rates("1M,3M,4M") == [1_000_000, 3_000_000, 4_000_000]
+    assert baud_rates("57600, 57.6k,4000000") == [57_600, 57_600, 4_000_000]
+    for bad in ("4X", "0", "-1M", "1.5"):
+        with pytest.raises(argparse.ArgumentTypeError, match="baud rate"):
+            baud_rates(bad)
