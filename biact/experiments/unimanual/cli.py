@@ -241,6 +241,7 @@ def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str]
               "chosen on validation seeds " + ", ".join(
                   f"{v}: ensemble_m {sel[v]['execution']['ensemble_m']:g}, "
                   f"replan {sel[v]['execution']['replan_s']:g} s"
+                  + (", velocity from the angle rows" if sel[v]['execution'].get('path_velocity') else "")
                   for v in variants if v in sel) + ".")
     md = rep.markdown(summary, variants, header)
     (out / "results.md").write_text(md)

@@ -25,9 +25,16 @@ VARIANTS = ("lstm", "biact-noforce", "biact")  # the paper's three rows, in its 
 DEMO_OBJECTS = ("foam_ball", "softball")  # the paper's training objects
 
 
-def _ensembling(*ms: float) -> tuple[Execution, ...]:
-    return tuple(Execution(ACT_EXECUTION.replan_s, ACT_EXECUTION.threshold, ACT_EXECUTION.blend_s, m)
+def _ensembling(*ms: float, path_velocity: bool = False) -> tuple[Execution, ...]:
+    return tuple(Execution(ACT_EXECUTION.replan_s, ACT_EXECUTION.threshold, ACT_EXECUTION.blend_s, m,
+                           path_velocity=float(path_velocity))
                  for m in ms)
+
+
+# Bi-ACT's candidates add its chunks run with the angle rows' derivative as the velocity reference: its
+# predicted velocity rows are a fraction of its own path's speed, and K_d(v_ref - v) brakes the follower
+# off its angles (docs/force_diagnosis.md). Bi-ACT without force always runs that way (its chunks carry no
+# velocity rows), so this puts both on the same footing; validation decides, the paper's law wins a tie.
 
 
 @dataclass(frozen=True)
@@ -68,7 +75,8 @@ PRESETS: dict[str, Preset] = {
             "fast", "tiny", (64, 112), (128, 224), 50,
             steps={"biact": 2000, "biact-noforce": 2000, "lstm": 600},
             overrides={"lstm": {"batch_size": 8, "seq_len": 50}},
-            candidates={"biact": _ensembling(0.1, 0.02), "biact-noforce": _ensembling(0.1, 0.02)},
+            candidates={"biact": _ensembling(0.1, 0.02) + _ensembling(0.1, path_velocity=True),
+                        "biact-noforce": _ensembling(0.1, 0.02)},
         ),
         Preset(
             "paper", "paper", (360, 640), (360, 640), 50,
@@ -76,7 +84,8 @@ PRESETS: dict[str, Preset] = {
             # the LSTM sees every 100 Hz frame of its windows: 8 streams x 50 steps x 2 cameras per step
             overrides={"lstm": {"batch_size": 8, "seq_len": 50, "lr": 1e-4, "lr_backbone": 1e-5}},
             val_trials=20,
-            candidates={"biact": _ensembling(0.1, 0.02, 0.3), "biact-noforce": _ensembling(0.1, 0.02, 0.3)},
+            candidates={"biact": _ensembling(0.1, 0.02, 0.3) + _ensembling(0.1, path_velocity=True),
+                        "biact-noforce": _ensembling(0.1, 0.02, 0.3)},
             device="auto", workers=4, train_workers=1, max_s=15.0,
         ),
         Preset(
