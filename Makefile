@@ -18,7 +18,7 @@ export PYTHONUNBUFFERED := 1
 # it names what is missing, and the tests that need it skip and say why.
 SYSTEM_TOOLS := ip:iproute2 iptables:iptables systemd-analyze:systemd openssl:openssl
 
-$(STAMP): pyproject.toml constraints.txt common/_wirefast.c common/_dxlcrc.c services/arm_driver/control/_pairfast.c
+$(STAMP): pyproject.toml constraints.txt common/_ndarray_fields.h common/_wirefast.c common/_dxlcrc.c services/arm_driver/control/_pairfast.c
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev]'

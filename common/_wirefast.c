@@ -21,6 +21,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "_ndarray_fields.h" /* the encoder reads its arrays directly */
+
 #define N_ARRAYS 10
 #define ENC_HDR 7
 
@@ -29,20 +31,6 @@ static PyObject *s_seq, *s_t_ns, *s_first_tick, *s_dt_ns, *s_rig, *s_arm, *s_mod
 static PyObject *s_leader, *s_follower, *s_buf, *s_side;
 static PyObject *s_sig[5];
 
-/* The ndarray fields read by the encoder: numpy's public PyArrayObject_fields layout (ndarraytypes.h), stable
- * across numpy 1.x and 2.x because every compiled extension's PyArray_DATA/NDIM/DIMS macros read it. setup()
- * checks it against a probe array and leaves the encoder off (the Python path runs) if it ever differs. */
-typedef struct {
-    PyObject_HEAD
-    char *data;
-    int nd;
-    Py_ssize_t *dimensions;
-    Py_ssize_t *strides;
-    PyObject *base;
-    PyObject *descr;
-    int flags;
-} ArrayFields;
-#define NPY_C_CONTIGUOUS 0x0001
 
 static PyObject *g_f8, *g_fallback, *g_encode_fallback;
 static int g_arrays_ok;

@@ -25,6 +25,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "../../../common/_ndarray_fields.h"
+
 enum { M_IDLE, M_TELEOP, M_AUTONOMOUS, M_UNILATERAL, M_HOLD, M_REPLAY, M_ESTOP, N_MODES }; /* pair.MODES */
 enum { C_NONE, C_DOB, C_GRAV };
 
@@ -417,22 +419,8 @@ static int tick(Kernel *k, double dt) {
     return 0;
 }
 
-/* The ndarray fields read for inputs: numpy's public PyArrayObject_fields layout (ndarraytypes.h), stable
- * across numpy 1.x and 2.x because every compiled extension's PyArray_DATA/NDIM/DIMS macros read it; the same
- * as common/_wirefast.c. setup() checks it against a probe array and otherwise leaves the direct read off (the
- * buffer protocol then serves, which costs numpy a small transient allocation per export). */
-typedef struct {
-    PyObject_HEAD
-    char *data;
-    int nd;
-    Py_ssize_t *dimensions;
-    Py_ssize_t *strides;
-    PyObject *base;
-    PyObject *descr;
-    int flags;
-} ArrayFields;
-#define NPY_C_CONTIGUOUS 0x0001
-#define NPY_ALIGNED 0x0100
+/* inputs are read straight from an ndarray when the layout of common/_ndarray_fields.h holds (setup()
+ * checks it); otherwise the buffer protocol serves, which costs numpy a small transient allocation per export */
 static PyTypeObject *g_ndarray;
 static PyObject *g_f8;
 static int g_arrays_ok;
