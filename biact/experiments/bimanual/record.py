@@ -22,7 +22,7 @@ from typing import Any
 from biact.demo import LiveDeployment, _free_port, write_deployment
 from biact.experiments.bimanual.presets import BimanualPreset
 from biact.experiments.unimanual.protocol import Ledger
-from biact.experiments.unimanual.record import _Console, record_episode, report_take
+from biact.experiments.unimanual.record import _Console, record_episode, takes_until_kept
 from common.errors import BiactError
 
 RIG = "alpha"
@@ -100,27 +100,15 @@ def record_demos(out: Path, task: str, preset: BimanualPreset, *, say: Any = pri
         try:
             client.wait_alive(["arm_driver", "camera", "recorder"], dep)
             _wait_frames(client, dep, CAMERAS)
-            seed = 0
-            while need > 0:
-                if seed >= MAX_ATTEMPTS * preset.demos_per_task:
-                    raise BiactError(f"{task}: only {len(kept)} of {preset.demos_per_task} scripted "
-                                     f"demonstrations succeeded in {seed} seeds; see {dep.log_path}")
-                if seed in tried:
-                    seed += 1
-                    continue
-                rec = {"task": task, "seed": seed,
-                       **record_episode(client, dep, rec_dir, f"{task}_seed{seed:04d}",
-                                        {"seed": seed, "mode": "teleop", "source": "bimanual"},
-                                        max_s=preset.demo_max_s, last_stage=stage_names[-1],
-                                        stage_names=stage_names)}
-                ledger.append(rec)
-                tried.add(seed)
-                if rec["kept"]:
-                    need -= 1
-                    kept.append(rec)
-                    bar.update(1)
-                report_take(rec, bar, say)
-                seed += 1
+            kept += takes_until_kept(
+                task, need, len(kept), tried,
+                lambda seed: {"task": task, "seed": seed,
+                              **record_episode(client, dep, rec_dir, f"{task}_seed{seed:04d}",
+                                               {"seed": seed, "mode": "teleop", "source": "bimanual"},
+                                               max_s=preset.demo_max_s, last_stage=stage_names[-1],
+                                               stage_names=stage_names)},
+                max_seeds=MAX_ATTEMPTS * preset.demos_per_task, ledger=ledger, bar=bar, say=say,
+                log_path=dep.log_path)
             time.sleep(1.0)  # the recorder lingers after the last stop for the final mark
         finally:
             client.close()

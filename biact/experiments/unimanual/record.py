@@ -104,24 +104,11 @@ def record_demos(out: Path, preset: Preset, *, say: Any = print) -> list[dict[st
         try:
             client.wait_alive(["arm_driver", "camera", "recorder"], dep)
             for obj in DEMO_OBJECTS:
-                seed = 0
-                while need[obj] > 0:
-                    if seed >= MAX_ATTEMPTS * preset.demos_per_object:
-                        raise BiactError(f"{obj}: only {len(kept[obj])} of {preset.demos_per_object} "
-                                         f"scripted demonstrations succeeded in {seed} seeds; see "
-                                         f"{dep.log_path}")
-                    if (obj, seed) in tried:
-                        seed += 1
-                        continue
-                    rec = _record_one(client, dep, rec_dir, obj, seed, preset)
-                    ledger.append(rec)
-                    tried.add((obj, seed))
-                    if rec["kept"]:
-                        need[obj] -= 1
-                        kept[obj].append(rec)
-                        bar.update(1)
-                    report_take(rec, bar, say)
-                    seed += 1
+                kept[obj] += takes_until_kept(
+                    obj, need[obj], len(kept[obj]), {s for o, s in tried if o == obj},
+                    lambda seed, obj=obj: _record_one(client, dep, rec_dir, obj, seed, preset),
+                    max_seeds=MAX_ATTEMPTS * preset.demos_per_object, ledger=ledger, bar=bar, say=say,
+                    log_path=dep.log_path)
             time.sleep(1.0)  # the recorder lingers after the last stop for the final mark
         finally:
             client.close()
@@ -136,6 +123,30 @@ def _record_one(client: _Console, dep: LiveDeployment, rec_dir: Path, obj: str, 
                          {"seed": seed, "object": obj, "mode": "teleop", "source": "unimanual"},
                          max_s=preset.demo_max_s, last_stage="place", stage_names=("pick", "move", "place"))
     return {"object": obj, "seed": seed, **rec}
+
+
+def takes_until_kept(what: str, need: int, have: int, tried: set[int], take: Callable[[int], dict[str, Any]],
+                     *, max_seeds: int, ledger: Ledger, bar: Any, say: Callable[[str], None],
+                     log_path: Path) -> list[dict[str, Any]]:
+    """Scripted takes on seeds 0, 1, ... (the ledger's `tried` ones skipped) until `need` more are kept, each
+    written to the ledger as it ends; the kept records. A scripted operator that keeps fewer than that in
+    `max_seeds` seeds means a broken world, not bad luck: it raises, naming the services log."""
+    new: list[dict[str, Any]] = []
+    seed = 0
+    while len(new) < need:
+        if seed >= max_seeds:
+            raise BiactError(f"{what}: only {have + len(new)} of {have + need} scripted demonstrations "
+                             f"succeeded in {seed} seeds; see {log_path}")
+        if seed not in tried:
+            rec = take(seed)
+            ledger.append(rec)
+            tried.add(seed)
+            if rec["kept"]:
+                new.append(rec)
+                bar.update(1)
+            report_take(rec, bar, say)
+        seed += 1
+    return new
 
 
 def report_take(rec: dict[str, Any], bar: Any, say: Callable[[str], None]) -> None:
