@@ -361,14 +361,16 @@ class EvalRig:
                     seen: bool = False, on_frame: Callable[[np.ndarray], None] | None = None,
                     frame_every: int = 40, video_camera: str = "side",
                     trace: dict[str, list] | None = None,
-                    gripper_trace: dict[str, list] | None = None) -> EpisodeResult:
-        """One autonomous episode in lockstep (see the module docstring). `trace`, if given, receives the
-        follower's measured positions per tick ("follower_pos") and the reference the autonomous law ran
-        ("reference_pos", NaN while another law runs) and the distance of its tool centre point from the
-        object's centre ("ee_object_m") for fidelity checks; `gripper_trace` every
-        10 ms from the switch on: "t" (s), the follower gripper's "tau" (its RFOB estimate, what the policy
-        sees), "tau_true" (MuJoCo's contact torque on it), "pos" (rad), "held" (1 while both fingers touch
-        the object)."""
+                    gripper_trace: dict[str, list] | None = None,
+                    start_jitter_m: float | None = None) -> EpisodeResult:
+        """One autonomous episode in lockstep (see the module docstring). `start_jitter_m`: the object's start
+        spread per axis for this episode (None: the task's default, sim.tasks.pick_place.START_JITTER).
+        `trace`, if given, receives the follower's measured positions per tick ("follower_pos") and the
+        reference the autonomous law ran ("reference_pos", NaN while another law runs) and the distance of
+        its tool centre point from the object's centre ("ee_object_m") for fidelity checks; `gripper_trace`
+        every 10 ms from the switch on: "t" (s), the follower gripper's "tau" (its RFOB estimate, what the
+        policy sees), "tau_true" (MuJoCo's contact torque on it), "pos" (rad), "held" (1 while both fingers
+        touch the object)."""
 
         session, p = self.session, self.pair
         self.source.use(policy)
@@ -419,8 +421,9 @@ class EvalRig:
 
         if isinstance(policy, ReplayPolicy):
             policy.start_ns = 0
+        spread = {} if start_jitter_m is None else {"start_jitter_m": float(start_jitter_m)}
         run = session.autonomous_episode(f"{label}_seed{seed}", seed, gate=self.gate, max_s=max_s,
-                                         on_tick=on_tick)
+                                         on_tick=on_tick, meta=spread)
         names = tuple(getattr(task, "stage_names", ("pick", "move", "place")))
         failure = run.failure or ("estop" if p.estopped else "")
         if not failure and not run.success:
@@ -447,14 +450,17 @@ class EvalRig:
 
 
 def teleop_episode(task: str, object_name: str, seed: int, arm: str, robot: str = "omx",
-                   robot_config: str | None = None, max_s: float = 14.0) -> tuple[Any, dict[str, bool]]:
-    """The scripted teleop episode of (object, seed), recorded at 1 kHz, on the same rig as EvalRig's."""
+                   robot_config: str | None = None, max_s: float = 14.0,
+                   start_jitter_m: float | None = None) -> tuple[Any, dict[str, bool]]:
+    """The scripted teleop episode of (object, seed), recorded at 1 kHz, on the same rig as EvalRig's
+    (start_jitter_m as in EvalRig.run_episode)."""
     from biact.experiments.sim_session import SimSession, sim_rig_config
 
     session = SimSession(sim_rig_config(robot, task, arm, pace="realtime"), object_name=object_name,
                          robot=robot_config)
     try:
-        run = session.teleop_episode(f"teleop_seed{seed}", seed, max_s=max_s, record=True)
+        spread = {} if start_jitter_m is None else {"start_jitter_m": float(start_jitter_m)}
+        run = session.teleop_episode(f"teleop_seed{seed}", seed, max_s=max_s, record=True, meta=spread)
     finally:
         session.close()
     return run.data, run.stages

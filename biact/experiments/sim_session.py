@@ -202,15 +202,16 @@ class SimSession:
     def teleop_episode(self, name: str, seed: int, *, object_name: str | None = None, max_s: float = 14.0,
                        tail_s: float = TAIL_S, record: bool = False, true_torque: bool = False,
                        frame_every: int = 0, render: Callable[[], dict[str, np.ndarray]] | None = None,
-                       after_reset: Callable[[SimSession], None] | None = None) -> EpisodeRun:
+                       after_reset: Callable[[SimSession], None] | None = None,
+                       meta: dict[str, Any] | None = None) -> EpisodeRun:
         """The scripted operator through the bilateral loop until its plan is done (plus tail_s), a failure
         latches, or max_s. record=True keeps every 1 kHz sample (and, with true_torque, the follower's true
         contact torque; with render, frames every frame_every ticks) in run.data (sim.episode.EpisodeData).
         after_reset(session) runs once the scene is reset, before the operator's first move (tests re-plan
-        the operator there)."""
+        the operator there). `meta`: more of the start event's meta (e.g. start_jitter_m)."""
         t0 = time.perf_counter()
-        meta = {"seed": seed, "mode": "teleop"} | ({"object": object_name} if object_name else {})
-        self._start(name, meta)
+        own = {"seed": seed, "mode": "teleop"} | ({"object": object_name} if object_name else {})
+        self._start(name, (meta or {}) | own)
         if after_reset is not None:
             after_reset(self)
         start = self.sim.episode_start_tick
@@ -238,13 +239,14 @@ class SimSession:
 
     def autonomous_episode(self, name: str, seed: int, *, gate: Gate, object_name: str | None = None,
                            max_s: float = 15.0, settle_s: float = AUTONOMOUS_SETTLE_S, tail_s: float = TAIL_S,
-                           on_tick: Callable[[], None] | None = None) -> EpisodeRun:
+                           on_tick: Callable[[], None] | None = None,
+                           meta: dict[str, Any] | None = None) -> EpisodeRun:
         """Reset to the home pose, hold settle_s, then autonomous behind `gate` until the task's last stage
         (pick_place: place; open_cap: open ...) or a failure latches (plus tail_s) or max_s after the switch.
-        on_tick runs after every tick."""
+        on_tick runs after every tick; `meta`: more of the start event's meta (e.g. start_jitter_m)."""
         t0 = time.perf_counter()
-        meta = {"seed": seed, "mode": "hold"} | ({"object": object_name} if object_name else {})
-        self._start(name, meta)
+        own = {"seed": seed, "mode": "hold"} | ({"object": object_name} if object_name else {})
+        self._start(name, (meta or {}) | own)
         run = EpisodeRun(name, seed, self.sim.object_name or "", "autonomous",
                          start_tick=self.sim.episode_start_tick)
         if self._has_mark(name, "rejected"):

@@ -174,6 +174,18 @@ class SimBackend:
             self._mark(driver, {"operator_done": 1, "tick": driver.tick})
 
     # ---- episodes ----
+    def _start_spread(self, value: object) -> float | str | None:
+        """The start spread an episode's meta asks for (its absence: the task's default), None for a task
+        that has no such setting and was not asked for one, or why the request is refused."""
+        if not hasattr(self.task, "start_jitter"):
+            return None if value is None else f"task {self.rig.task!r} takes no start_jitter_m"
+        from sim.tasks.pick_place import start_jitter_from
+
+        try:
+            return start_jitter_from(value)
+        except ValueError as exc:
+            return str(exc)
+
     def _handle_event(self, driver: ArmDriver, ev: EpisodeEvent) -> None:
         if ev.event == "start":
             self._start(driver, ev)
@@ -184,6 +196,11 @@ class SimBackend:
         meta = ev.meta
         seed = int(meta.get("seed", self.counters["episodes"]))
         obj = meta.get("object")
+        spread = self._start_spread(meta.get("start_jitter_m"))
+        if isinstance(spread, str):  # checked before anything changes: a bad start moves nothing
+            log.warning("episode %s: %s", ev.episode, spread)
+            self._mark(driver, {"rejected": 1, "reason": spread[:200]}, ev.episode)
+            return
         if self.episode is not None:
             self._stop(driver, ev)
         if obj and self.task is not None and obj != self.object_name:
@@ -200,6 +217,8 @@ class SimBackend:
                 return
         from sim.operators.setup import reset_episode
 
+        if spread is not None:
+            self.task.start_jitter = spread
         self.episode_setup = reset_episode(self.setup, seed)
         self.operator = self.setup.operator
         mode = str(meta.get("mode", "teleop"))

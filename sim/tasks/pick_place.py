@@ -31,8 +31,10 @@ PICK_HALF = 0.035  # square marker half-size
 PLACE_CENTER = (0.19, 0.10)
 PLACE_RADIUS = 0.05
 # Object start offset from the pick centre, uniform per axis (m); the yaw is uniform over the full circle.
-# +-15 mm: the demo's policy and the README's figures were measured with it. Issue 13's protocol asks for a
-# wider spread (+-25 mm was tried on the unimanual branch); that waits for the demo to be re-validated at it.
+# The default +-15 mm is the demo's (its policy and the README's demo figures were measured with it); an
+# episode may ask for another (episode meta "start_jitter_m", PickPlaceTask.start_jitter): the unimanual
+# experiment's protocol randomizes more widely. At most the pick marker's half-size, so the object's centre
+# always starts on the marker.
 START_JITTER = 0.015
 LIFT_MIN = 0.015  # m above its start height before a grasp counts as a pick
 REST_SPEED = 0.05  # m/s: an object slower than this and touching the table is resting
@@ -55,6 +57,18 @@ class StageState:
         return {"pick": self.pick, "move": self.move, "place": self.place, "failed": self.failed}
 
 
+def start_jitter_from(value: object) -> float:
+    """An episode's "start_jitter_m" (None: the default START_JITTER) as metres, or ValueError naming the
+    allowed range: a spread past the pick marker would start objects off it, a negative one is no spread."""
+    if value is None:
+        return START_JITTER
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or not 0.0 <= value <= PICK_HALF:
+        raise ValueError(f"start_jitter_m {value!r}: a number of metres from 0 to {PICK_HALF} (the pick "
+                         "marker's half-size)")
+    return float(value)
+
+
 @dataclass
 class PickPlaceTask:
     """One object, one follower. `pair` names the leader/follower pair in the sim.robots scene."""
@@ -73,6 +87,7 @@ class PickPlaceTask:
     # sim time (s) by which the object must be up, or the episode fails ("not picked up"); None: no limit.
     # A replay or a scripted plan knows when its lift ends; waiting past it only burns simulation.
     pick_deadline_s: float | None = None
+    start_jitter: float = START_JITTER  # m, per axis: the next reset's spread (start_jitter_from checks it)
     _monitor_model: object = field(init=False, default=None)
     _ids: dict[str, object] = field(init=False, default_factory=dict)
 
@@ -118,7 +133,7 @@ class PickPlaceTask:
         m, d = world.model, world.data
         rng = np.random.default_rng(seed)
         self._bind(m)
-        off = rng.uniform(-START_JITTER, START_JITTER, 2)
+        off = rng.uniform(-self.start_jitter, self.start_jitter, 2)
         yaw = float(rng.uniform(-math.pi, math.pi))
         self.start_pos = np.array([*(self.pick_center + off), 0.0005])
         self.start_yaw = yaw
