@@ -38,7 +38,9 @@ from typing import Any
 
 import numpy as np
 
+from biact.experiments.unimanual.presets import PROTOCOL_START_JITTER
 from common.errors import ConfigError
+from sim.tasks.pick_place import PICK_HALF, START_JITTER, start_jitter_from
 
 OFFSETS_MM = (-3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0)
 MODES = ("position", "bilateral")
@@ -62,6 +64,9 @@ class WindowPoint:
     physics: dict[str, Any]
     sim_s: float
     demo_success: bool
+    # the object's start spread per axis; a journal line written before the spread was recorded ran with the
+    # task's default, which is what the default says
+    start_jitter_m: float = START_JITTER
 
 
 def touch_angle(demo: Any) -> float:
@@ -141,18 +146,21 @@ def failure_cause(success: bool, failure: str, stages: dict[str, bool]) -> str:
     return "other"
 
 
-def run_unit(obj: str, seed: int, offsets: Sequence[float], modes: Sequence[str]) -> list[WindowPoint]:
-    """Every (mode, offset) point of one object and seed, on one rig: the demonstration, then its replays."""
+def run_unit(obj: str, seed: int, offsets: Sequence[float], modes: Sequence[str],
+             start_jitter_m: float = PROTOCOL_START_JITTER) -> list[WindowPoint]:
+    """Every (mode, offset) point of one object and seed, on one rig: the demonstration, then its replays
+    (the object's start drawn within start_jitter_m per axis, as the unimanual experiment's)."""
     from biact.experiments.evaluate import EvalRig, ReplayPolicy, teleop_episode
     from biact.experiments.sim_session import AUTONOMOUS_SETTLE_S
 
     logging.getLogger("biact.arm_driver").setLevel(logging.WARNING)
-    demo, demo_stages = teleop_episode("pick_place", obj, seed, ARM)
+    demo, demo_stages = teleop_episode("pick_place", obj, seed, ARM, start_jitter_m=start_jitter_m)
     demo_ok = all(demo_stages.get(k) for k in ("pick", "move", "place"))
     if float(demo.meta.get("physics", {}).get("first_touch_s", -1.0)) < 0.0:  # no width to offset from
         return [WindowPoint(object=obj, seed=seed, mode=m, offset_mm=float(o), success=False, stages={},
                             failure="the demonstration never touched the object", cause="demo failed",
-                            physics={}, sim_s=0.0, demo_success=False) for m in modes for o in offsets]
+                            physics={}, sim_s=0.0, demo_success=False, start_jitter_m=start_jitter_m)
+                for m in modes for o in offsets]
     rig = EvalRig("pick_place", obj, ARM)  # the same robot (sensing, unit) as the demonstration's world
     lift = demo.meta.get("phases", {}).get("lift")
     # the task's clock starts at the reset, the replay's when the arm goes autonomous after the settle
@@ -164,11 +172,12 @@ def run_unit(obj: str, seed: int, offsets: Sequence[float], modes: Sequence[str]
                 ep = commanded_width_episode(demo, off * 1e-3)
                 pol = ReplayPolicy(ep, ARM, pos_only=mode == "position")
                 r = rig.run_episode(pol, seed, label=f"{mode} {off:+g} mm",
-                                    max_s=demo.duration_s + PLACE_GRACE_S)
+                                    max_s=demo.duration_s + PLACE_GRACE_S, start_jitter_m=start_jitter_m)
                 out.append(WindowPoint(object=obj, seed=seed, mode=mode, offset_mm=float(off),
                                        success=r.success, stages=r.stages, failure=r.failure,
                                        cause=failure_cause(r.success, r.failure, r.stages),
-                                       physics=r.physics, sim_s=r.sim_s, demo_success=demo_ok))
+                                       physics=r.physics, sim_s=r.sim_s, demo_success=demo_ok,
+                                       start_jitter_m=start_jitter_m))
     finally:
         rig.close()
     return out
@@ -190,15 +199,18 @@ def _load(path: Path) -> list[WindowPoint]:
 
 
 def sweep(objects: Sequence[str], seeds: Sequence[int], offsets: Sequence[float], modes: Sequence[str],
-          out: Path, jobs: int = 1, progress: bool = True) -> list[WindowPoint]:
-    """Run every (object, seed) unit not already in out/window.jsonl; return all points."""
+          out: Path, jobs: int = 1, progress: bool = True,
+          start_jitter_m: float = PROTOCOL_START_JITTER) -> list[WindowPoint]:
+    """Run every (object, seed) unit not already in out/window.jsonl at this start spread; return all
+    points (of this spread: a journal's points of another are kept in it but neither reused nor returned)."""
     from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
     journal = out / "window.jsonl"
     wanted = {(m, float(o)) for m in modes for o in offsets}
     points = [p for p in _load(journal)
-              if p.object in objects and p.seed in seeds and (p.mode, p.offset_mm) in wanted]
+              if p.object in objects and p.seed in seeds and (p.mode, p.offset_mm) in wanted
+              and math.isclose(p.start_jitter_m, start_jitter_m, abs_tol=1e-9)]
     have: dict[tuple[str, int], set] = {}
     for p in points:
         have.setdefault((p.object, p.seed), set()).add((p.mode, p.offset_mm))
@@ -220,12 +232,13 @@ def sweep(objects: Sequence[str], seeds: Sequence[int], offsets: Sequence[float]
     try:
         if jobs <= 1:
             for o, s in units:
-                keep(run_unit(o, s, offsets, modes))
+                keep(run_unit(o, s, offsets, modes, start_jitter_m))
         else:
             import multiprocessing as mp
 
             with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-                futures = [pool.submit(run_unit, o, s, tuple(offsets), tuple(modes)) for o, s in units]
+                futures = [pool.submit(run_unit, o, s, tuple(offsets), tuple(modes), start_jitter_m)
+                           for o, s in units]
                 for fut in as_completed(futures):
                     keep(fut.result())
     finally:
@@ -340,6 +353,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="execution laws: position, bilateral (default both)")
     parser.add_argument("--jobs", type=int, default=1, metavar="N",
                         help="worker processes, one object and seed each (default 1; 2 on a 2-core machine)")
+    parser.add_argument("--start-jitter-mm", type=float, default=PROTOCOL_START_JITTER * 1e3, metavar="MM",
+                        help="the object's start spread per axis (default "
+                             f"{PROTOCOL_START_JITTER * 1e3:g}, the unimanual experiment's)")
     parser.add_argument("--out", type=Path, default=Path("runs/window"), metavar="DIR",
                         help="window.jsonl (resumable), window.json and window.png (default runs/window)")
 
@@ -360,8 +376,14 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--seeds", "seeds", f"must be >= 1, got {args.seeds}")
     offsets = _floats(args.offsets)
     seeds = list(range(args.seed, args.seed + args.seeds))
+    try:
+        spread = start_jitter_from(args.start_jitter_mm * 1e-3)
+    except ValueError:
+        raise ConfigError("--start-jitter-mm", "start_jitter_mm", f"{args.start_jitter_mm:g} mm",
+                          f"0 to {PICK_HALF * 1e3:g} mm, the pick marker's half-size") from None
     t0 = time.perf_counter()
-    points = sweep(objects, seeds, offsets, modes, args.out, jobs=args.jobs)
+    points = sweep(objects, seeds, offsets, modes, args.out, jobs=args.jobs, start_jitter_m=spread)
+    print(f"object start: within +-{spread * 1e3:g} mm of the pick centre per axis, any yaw")
     wall = time.perf_counter() - t0
     print()
     for m in modes:
@@ -371,6 +393,7 @@ def run(args: argparse.Namespace) -> int:
     if bad_demos:
         print(f"scripted demonstrations that failed themselves (their replays still ran): {bad_demos}")
     body = {"objects": objects, "seeds": seeds, "offsets_mm": offsets, "modes": modes, "wall_s": wall,
+            "start_jitter_m": spread,
             "maps": {m: success_map(points, objects, offsets, m) for m in modes},
             "points": [dataclasses.asdict(p) for p in points]}
     (args.out / "window.json").write_text(json.dumps(_clean(body), indent=1, allow_nan=False))

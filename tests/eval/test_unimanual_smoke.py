@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from biact.experiments.unimanual import cli
+from biact.experiments.unimanual.presets import PRESETS
 from biact.experiments.unimanual.protocol import Ledger
 from common.errors import ConfigError
 from sim.tasks.pick_place import START_JITTER
@@ -31,6 +32,7 @@ def test_smoke_experiment_runs_end_to_end_and_resumes(tmp_path, capsys) -> None:
     assert cli.run(_args(["--preset", "smoke", "--out", str(out)])) == 0
     demos = Ledger(out / "demos.jsonl").read()
     assert [(d["object"], d["kept"]) for d in demos] == [("foam_ball", True), ("softball", True)]
+    assert all(d["start_jitter_m"] == PRESETS["smoke"].start_jitter_m for d in demos)
     for d in demos:  # written by the recorder service into DIR/demos
         assert d["file"].endswith(".mcap") and (out / "demos").resolve() in Path(d["file"]).parents
     for v in ("lstm", "biact-noforce", "biact"):
@@ -47,11 +49,14 @@ def test_smoke_experiment_runs_end_to_end_and_resumes(tmp_path, capsys) -> None:
     md = (out / "results.md").read_text()
     assert "Bi-ACT (w/ force)" in md and "80/80/80/80" in md and "Wilson" in md  # the paper's glue-jar row
     body = json.loads((out / "results.json").read_text())
-    # the result states the start spread the trials really had (the task's; issue 13 asks for wider than it)
+    # the result states the start spread the trials were run with: the preset's, wider than the demo's
+    spread = PRESETS["smoke"].start_jitter_m
+    assert spread > START_JITTER
     assert body["trials"] == body["expected_trials"] == 6
-    assert body["start_state"]["position_jitter_m"] == START_JITTER
+    assert body["start_state"]["position_jitter_m"] == spread
+    assert all(t["start_jitter_m"] == spread for t in trials)
     offsets = np.array([t["start_xy"] for t in trials])  # from the pick centre
-    assert np.all(np.abs(offsets) <= START_JITTER + 1e-6), offsets
+    assert np.all(np.abs(offsets) <= spread + 1e-6), offsets
     for png in ("results.png", "torque_hardness.png", "torque_consistency.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "== report" in (out / "experiment.log").read_text()

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from biact.cli import main as biact_main
+from biact.experiments.unimanual.presets import PROTOCOL_START_JITTER
 
 
 def test_window_prints_plots_and_resumes(tmp_path: Path, capsys) -> None:  # noqa: ANN001
@@ -34,6 +35,17 @@ def test_window_prints_plots_and_resumes(tmp_path: Path, capsys) -> None:  # noq
     assert biact_main(argv) == 0
     assert (out / "window.jsonl").read_text().splitlines() == lines
     assert "4 episodes" in capsys.readouterr().out
+    # the map is read on the unimanual experiment's start spread, and a journal's points of another spread
+    # are neither reused nor mixed in
+    assert body["start_jitter_m"] == PROTOCOL_START_JITTER
+    assert all(p["start_jitter_m"] == PROTOCOL_START_JITTER for p in body["points"])
+    narrow = argv[:-2] + ["--modes", "position", "--offsets=-3", "--start-jitter-mm", "15", "--out", str(out)]
+    assert biact_main(narrow) == 0
+    assert len((out / "window.jsonl").read_text().splitlines()) == len(lines) + 1  # simulated afresh
+    body = json.loads((out / "window.json").read_text())
+    assert body["start_jitter_m"] == 0.015 and [p["start_jitter_m"] for p in body["points"]] == [0.015]
+    assert biact_main(argv + ["--start-jitter-mm", "40"]) == 2
+    assert "field 'start_jitter_mm': 40 mm (allowed: 0 to 35 mm" in capsys.readouterr().err
 
 
 def test_the_commanded_width_replaces_the_grip_only_while_the_hand_holds() -> None:

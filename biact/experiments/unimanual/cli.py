@@ -152,7 +152,7 @@ def select(out: Path, preset: Any, variants: tuple[str, ...], workers: int, say:
         for ex in cands[v]:
             for obj in DEMO_OBJECTS:
                 groups.append(TrialGroup("val", v, 0, ck, obj, True, validation_seeds(preset), ex.to_dict(),
-                                         preset.camera_size, preset.max_s,
+                                         preset.camera_size, preset.max_s, preset.start_jitter_m,
                                          objects_file=str(objects_file or "")))
     if groups:
         say(f"selection: {sum(len(g.seeds) for g in groups)} validation trials (seeds "
@@ -199,8 +199,8 @@ def test(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str], 
             for v in variants:
                 groups.append(TrialGroup("test", v, s, str(_checkpoint(out, v, s)), obj, obj in DEMO_OBJECTS,
                                          trial_seeds(preset, s), sel[v]["execution"], preset.camera_size,
-                                         preset.max_s, objects_file=str(objects_file or ""),
-                                         traces=str(out / "traces")))
+                                         preset.max_s, preset.start_jitter_m,
+                                         objects_file=str(objects_file or ""), traces=str(out / "traces")))
     say(f"test: {sum(len(g.seeds) for g in groups)} trials ({len(variants)} variants x {preset.train_seeds} "
         f"training seeds x {len(objects)} objects x {preset.trials} seeds from {preset.test_seed0}), "
         "lockstep")
@@ -214,8 +214,6 @@ def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str]
     from biact.experiments.unimanual import torque
     from biact.experiments.unimanual.presets import DEMO_OBJECTS
     from biact.experiments.unimanual.protocol import Ledger, write_json
-    from sim.tasks.pick_place import START_JITTER
-
     trials = [t for t in Ledger(out / "test_trials.jsonl")
               if t["variant"] in variants and t["object"] in objects
               and int(t["train_seed"]) < preset.train_seeds]
@@ -227,7 +225,10 @@ def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str]
     expected = len(variants) * preset.train_seeds * len(objects) * preset.trials
     xy = [t["start_xy"] for t in trials if t.get("start_xy")]
     yaw = [t["start_yaw"] for t in trials if t.get("start_yaw") is not None]
-    spread = {"position_jitter_m": START_JITTER, "yaw_range_rad": [-3.141592653589793, 3.141592653589793],
+    # what the trials were run with (a run resumed across a change of preset would show two values)
+    jitters = sorted({float(t.get("start_jitter_m", preset.start_jitter_m)) for t in trials})
+    spread = {"position_jitter_m": jitters[0] if len(jitters) == 1 else jitters,
+              "yaw_range_rad": [-3.141592653589793, 3.141592653589793],
               "measured_x_m": [min(p[0] for p in xy), max(p[0] for p in xy)] if xy else None,
               "measured_y_m": [min(p[1] for p in xy), max(p[1] for p in xy)] if xy else None,
               "measured_yaw_rad": [min(yaw), max(yaw)] if yaw else None}
@@ -236,9 +237,9 @@ def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str]
               f"trials)\n\nSuccess in % with 95 % Wilson intervals, {preset.train_seeds} training seeds x "
               f"{preset.trials} "
               f"trials per cell (test seeds {preset.test_seed0}+, fresh start states: object within "
-              f"+-{START_JITTER * 1e3:.0f} mm of the pick centre per axis, any yaw). 'paper' is the paper's "
-              "Pick/Move/Place/Total for the same cell. Forces: median over the cell's trials. Executions "
-              "chosen on validation seeds " + ", ".join(
+              f"+-{' / '.join(f'{j * 1e3:.0f}' for j in jitters)} mm of the pick centre per axis, any "
+              "yaw). 'paper' is the paper's Pick/Move/Place/Total for the same cell. Forces: median over "
+              "the cell's trials. Executions chosen on validation seeds " + ", ".join(
                   f"{v}: ensemble_m {sel[v]['execution']['ensemble_m']:g}, "
                   f"replan {sel[v]['execution']['replan_s']:g} s"
                   + (", velocity from the angle rows" if sel[v]['execution'].get('path_velocity') else "")

@@ -22,6 +22,10 @@ from dataclasses import dataclass, field
 from policy_server.variants import ACT_EXECUTION, RECURRENT_EXECUTION, Execution
 
 VARIANTS = ("lstm", "biact-noforce", "biact")  # the paper's three rows, in its order
+# The object's start spread per axis for demonstrations, validation and test alike (the yaw is always the
+# full circle): wider than the demo's +-15 mm (sim.tasks.pick_place.START_JITTER), as the protocol asks, and
+# within the pick marker. `biact experiment window` uses it too, so its map is read on the same starts.
+PROTOCOL_START_JITTER = 0.025
 DEMO_OBJECTS = ("foam_ball", "softball")  # the paper's training objects
 
 
@@ -58,6 +62,7 @@ class Preset:
     trials: int = 10
     objects: tuple[str, ...] | None = None  # None: the nine paper objects (+ --objects-file ones)
     max_s: float = 12.0  # sim seconds after the switch to autonomous before an episode is cut off
+    start_jitter_m: float = PROTOCOL_START_JITTER
     demo_max_s: float = 30.0
     device: str = "cpu"
     workers: int = 2  # processes for the trials

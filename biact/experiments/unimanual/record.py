@@ -120,9 +120,10 @@ def record_demos(out: Path, preset: Preset, *, say: Any = print) -> list[dict[st
 def _record_one(client: _Console, dep: LiveDeployment, rec_dir: Path, obj: str, seed: int,
                 preset: Preset) -> dict[str, Any]:
     rec = record_episode(client, dep, rec_dir, f"{obj}_seed{seed:04d}",
-                         {"seed": seed, "object": obj, "mode": "teleop", "source": "unimanual"},
+                         {"seed": seed, "object": obj, "mode": "teleop", "source": "unimanual",
+                          "start_jitter_m": preset.start_jitter_m},
                          max_s=preset.demo_max_s, last_stage="place", stage_names=("pick", "move", "place"))
-    return {"object": obj, "seed": seed, **rec}
+    return {"object": obj, "seed": seed, "start_jitter_m": preset.start_jitter_m, **rec}
 
 
 def takes_until_kept(what: str, need: int, have: int, tried: set[int], take: Callable[[int], dict[str, Any]],

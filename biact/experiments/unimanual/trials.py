@@ -49,6 +49,7 @@ class TrialGroup:
     execution: dict[str, float]
     render_size: tuple[int, int]
     max_s: float
+    start_jitter_m: float  # the object's start spread per axis (Preset.start_jitter_m)
     objects_file: str = ""
     traces: str = ""  # folder for gripper traces ("" : none)
     keys: list[tuple] = field(default_factory=list)
@@ -94,14 +95,14 @@ def run_group(g: TrialGroup, report: Callable[[dict[str, Any]], None]) -> int:
             trace: dict[str, list] = {}
             t = time.perf_counter()
             r = rig.run_episode(runner, seed, label=g.variant, max_s=g.max_s, seen=g.seen,
-                                gripper_trace=trace if g.traces else None)
+                                gripper_trace=trace if g.traces else None, start_jitter_m=g.start_jitter_m)
             rec = {"stage": g.stage, "variant": g.variant, "train_seed": g.train_seed, "object": g.object,
                    "seed": seed, "execution_id": g.execution_id, "execution": g.execution,
                    "seen": g.seen, "stages": r.stages, "success": r.success, "failure": r.failure,
                    "sim_s": r.sim_s, "wall_s": time.perf_counter() - t, "policy_s": r.policy_s,
                    "inferences": r.inferences, "law": r.law, "watchdog_holds": r.watchdog_holds,
                    "chunks_rejected": r.chunks_rejected, "grip_tau_true": r.grip_tau_true,
-                   "start_xy": r.start_xy, "start_yaw": r.start_yaw,
+                   "start_xy": r.start_xy, "start_yaw": r.start_yaw, "start_jitter_m": g.start_jitter_m,
                    "recurrent_resets": r.recurrent_resets,
                    "physics": dict(getattr(r, "physics", {}) or {})}
             if g.traces:
