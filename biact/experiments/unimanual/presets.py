@@ -6,8 +6,11 @@ tuned on the test seeds, the untrained objects, or the table.
 
 - `fast`: this 2-core CPU machine, in about two hours (resumable): the tiny model preset at 64x112 with
   cameras rendered at 128x224 (an exact 2x, which the JPEG decoder's DCT scaling does for free), 50 Hz
-  cameras, 2000 steps for each ACT variant and 600 windows (8 streams x 50 steps) for the LSTM (a window
+  cameras, 4000 steps for each ACT variant and 600 windows (8 streams x 50 steps) for the LSTM (a window
   puts ~400 distinct frames through the backbone, an ACT step 32: the LSTM's run is still the longer one).
+  4000, not the 2000 it had: at 2000 both ACT variants' validation loss (held-out demonstration files) was
+  still falling by 5-10 % per 400 steps when the cosine schedule ended; the run takes longer than two hours
+  here, in parts (--train-seeds).
 - `paper`: a GPU machine: the paper preset (ACT's defaults: d_model 512, ResNet18, k = 100) at the paper's
   360x640 (50 Hz cameras: the decoded frames of 50 demonstrations at full size fill ~27 GB), ACT's learning
   rate and a longer schedule, one training run at a time.
@@ -78,7 +81,7 @@ PRESETS: dict[str, Preset] = {
     for p in (
         Preset(
             "fast", "tiny", (64, 112), (128, 224), 50,
-            steps={"biact": 2000, "biact-noforce": 2000, "lstm": 600},
+            steps={"biact": 4000, "biact-noforce": 4000, "lstm": 600},
             overrides={"lstm": {"batch_size": 8, "seq_len": 50}},
             candidates={"biact": _ensembling(0.1, 0.02) + _ensembling(0.1, path_velocity=True),
                         "biact-noforce": _ensembling(0.1, 0.02)},
