@@ -225,8 +225,11 @@ def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str]
     expected = len(variants) * preset.train_seeds * len(objects) * preset.trials
     xy = [t["start_xy"] for t in trials if t.get("start_xy")]
     yaw = [t["start_yaw"] for t in trials if t.get("start_yaw") is not None]
-    # what the trials were run with (a run resumed across a change of preset would show two values)
-    jitters = sorted({float(t.get("start_jitter_m", preset.start_jitter_m)) for t in trials})
+    # what the trials were run with (a run resumed across a change of preset would show two values); a trial
+    # recorded before the spread was sent ran with the task's default, as the window journal reads it too
+    from sim.tasks.pick_place import START_JITTER
+
+    jitters = sorted({float(t.get("start_jitter_m", START_JITTER)) for t in trials})
     spread = {"position_jitter_m": jitters[0] if len(jitters) == 1 else jitters,
               "yaw_range_rad": [-3.141592653589793, 3.141592653589793],
               "measured_x_m": [min(p[0] for p in xy), max(p[0] for p in xy)] if xy else None,
