@@ -4,8 +4,8 @@ allowed.
 
     [rigs.<rig>]        host, robot, backend ("sim" | "dynamixel"), task, pace, operator, world_rate_hz,
                         block, bus_io ("auto" | "sequential" | "multiplexed" | "concurrent")
-    [rigs.<rig>.chunks] timeout_s, blend_s, ensemble_m, path_velocity, limit_margin, ref_tolerance, replan_s,
-                        threshold
+    [rigs.<rig>.chunks] timeout_s, blend_s, ensemble_m, path_velocity, force_joints, limit_margin,
+                        ref_tolerance, replan_s, threshold
     [rigs.<rig>.arms.<arm>]  leader_port, follower_port, leader_ids, follower_ids, baud
     [zenoh]             routers.<host> (the endpoint this driver connects to), multicast_scouting, tls
 """
@@ -37,6 +37,9 @@ class ChunkConfig:
     # full chunks run with the derivative of their angle rows as the velocity reference, not their own
     # velocity rows (ChunkExecutor says why)
     path_velocity: bool = False
+    # the joints a full (pos, vel, tau) chunk drives with the 4ch law; the others run the position law on its
+    # angles, as a position-only chunk runs every joint (control/pair.py says why). Empty: every joint
+    force_joints: tuple[str, ...] = ()
     limit_margin: float = 0.02  # rad beyond the joint limits a chunk may reach before it is rejected
     # velocity and torque references may exceed vel_limit and K_t * current_limit by this fraction (a
     # model's regression noise around a demonstration that ran at the limit) before the chunk is rejected
@@ -114,6 +117,15 @@ def _flag(table: dict[str, Any], key: str, default: bool, file: str, where: str)
     return v
 
 
+def _joint_names(table: dict[str, Any], key: str, file: str, where: str) -> tuple[str, ...]:
+    # which names the robot has is checked where its config is loaded (rig.make_pair)
+    v = table.get(key, [])
+    if not isinstance(v, list) or not all(isinstance(j, str) and j for j in v) or len(set(v)) != len(v):
+        raise ConfigError(file, f"{where}.{key}", f"got {v!r}",
+                          "a list of distinct joint names (empty: every joint)")
+    return tuple(v)
+
+
 def _choice(
     table: dict[str, Any], key: str, default: str, allowed: tuple[str, ...], file: str, where: str
 ) -> str:
@@ -143,6 +155,7 @@ def parse_rig(raw: dict[str, Any], rig: str, file: str) -> RigConfig:
         blend_s=_num(c, "blend_s", 0.05, file, cw, 0.0, 5.0),
         ensemble_m=_num(c, "ensemble_m", -1.0, file, cw),
         path_velocity=_flag(c, "path_velocity", False, file, cw),
+        force_joints=_joint_names(c, "force_joints", file, cw),
         limit_margin=_num(c, "limit_margin", 0.02, file, cw, 0.0, 1.0),
         ref_tolerance=_num(c, "ref_tolerance", 0.1, file, cw, 0.0, 1.0),
         max_future_s=_num(c, "max_future_s", 5.0, file, cw, 0.0),

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from common.clock import DeploymentClock, RealtimeClock
+from common.errors import ConfigError
 from common.motor_bus import MotorBus, OperatingMode
 from common.realtime import RateKeeper
 from common.timing import TICK_NS
@@ -46,6 +47,17 @@ def arm_limits(rig: str, arm: str, robot: RobotConfig, chunks: ChunkConfig) -> A
     return ArmLimits.for_robot(rig, arm, robot, chunks)
 
 
+def make_controller(rig: RigConfig, robot: RobotConfig) -> PairController:
+    """A pair's controller at the rig's rate, with the chunks' force joints (a fresh one after a torque-off
+    too: ArmDriver.make_controller)."""
+    controller = PairController(robot, dt=1.0 / rig.rate_hz)
+    try:
+        controller.set_force_joints(rig.chunks.force_joints)
+    except ValueError as e:
+        raise ConfigError(rig.source or "(rig config)", f"rigs.{rig.name}.chunks.force_joints", str(e)) from e
+    return controller
+
+
 def make_pair(index: int, arm: str, rig: RigConfig, robot: RobotConfig, leader: MotorBus, follower: MotorBus,
               out: queue.SimpleQueue) -> Pair:
     """One leader/follower pair with everything the loop keeps for it; both buses in current mode."""
@@ -58,7 +70,7 @@ def make_pair(index: int, arm: str, rig: RigConfig, robot: RobotConfig, leader: 
         joints=tuple(robot.joints),
         leader=leader,
         follower=follower,
-        controller=PairController(robot, dt=1.0 / rig.rate_hz),
+        controller=make_controller(rig, robot),
         executor=ChunkExecutor(n, timeout_s=c.timeout_s, blend_s=c.blend_s,
                                ensemble_m=c.ensemble_m if c.ensemble_m >= 0 else None,
                                path_velocity=c.path_velocity),
@@ -109,7 +121,7 @@ class Rig:
             leader, follower = sim.buses(arm.name) if sim is not None else _hardware_buses(rig, arm)
             pairs.append(make_pair(i, arm.name, rig, robot_cfg, leader, follower, out))
         driver = ArmDriver(rig.name, pairs, out,
-                           make_controller=lambda: PairController(robot_cfg, 1.0 / rig.rate_hz),
+                           make_controller=lambda: make_controller(rig, robot_cfg),
                            bus_io=rig.bus_io)
         return cls(config=rig, robot=robot_cfg, driver=driver, sim=sim)
 

@@ -303,6 +303,31 @@ def test_config_errors_name_file_field_and_allowed(tmp_path) -> None:  # noqa: A
         load_driver_config(ok, "omx")
 
 
+def test_force_joints_reach_every_controller_and_a_bad_name_is_refused(tmp_path) -> None:  # noqa: ANN001
+    from common.errors import ConfigError
+    from services.arm_driver.rig import Rig
+
+    path = driver_toml(tmp_path / "fj.toml")
+    assert load_driver_config(path, "omx").rig.chunks.force_joints == ()  # every joint: the paper's law
+    path.write_text(path.read_text().replace("blend_s = 0.02", 'blend_s = 0.02\nforce_joints = ["gripper"]'))
+    rig = Rig.build(load_driver_config(path, "omx").rig)
+    try:
+        p = rig.driver.pairs[0]
+        assert p.controller.force_joints == ("gripper",)
+        rig.driver._fresh_controller(p)  # the controller made anew after a torque-off keeps them
+        assert p.controller.force_joints == ("gripper",)
+    finally:
+        rig.close()
+    for bad, match in (('["gripper", "wrist"]', r"chunks.force_joints.*unknown joint\(s\) 'wrist'"),
+                       ('"gripper"', r"chunks.force_joints.*a list of distinct joint names"),
+                       ('["gripper", "gripper"]', r"chunks.force_joints.*distinct")):
+        path.write_text(path.read_text().split("force_joints")[0] + f"force_joints = {bad}\n"
+                        + path.read_text().split("force_joints")[1].split("\n", 1)[1])
+        with pytest.raises(ConfigError, match=match) as e:
+            Rig.build(load_driver_config(path, "omx").rig)
+        assert str(path) in str(e.value)
+
+
 def _parked(driver, timeout: float = 5.0) -> int:  # noqa: ANN001
     """The tick a lockstep world waits at (it stops advancing)."""
     import time

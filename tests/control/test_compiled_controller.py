@@ -73,8 +73,11 @@ def _compare(c, ref, what: str) -> float:  # noqa: ANN001
     return worst
 
 
-def _run(cfg, ticks: int, seed: int, switch_every: int) -> tuple[float, set[str], int, int]:  # noqa: ANN001
+def _run(cfg, ticks: int, seed: int, switch_every: int,  # noqa: ANN001
+         force_joints: tuple[str, ...] = ()) -> tuple[float, set[str], int, int]:
     c, ref = _pair(cfg)
+    for ctl in (c, ref):
+        ctl.set_force_joints(force_joints)
     rng = np.random.default_rng(seed + 1)
     seen, worst, walls, brakes, planes = set(), 0.0, 0, 0, 0
     for k, (lp, lc, fp, fc, dt) in enumerate(_states(cfg, ticks, seed)):
@@ -135,6 +138,13 @@ def test_compiled_tick_matches_numpy_with_no_keepout_planes():
     cfg = dataclasses.replace(load_robot_config("omx"), keepout=())
     worst, seen, _, planes = _run(cfg, 3_000, seed=4, switch_every=250)
     assert planes == 0 and worst <= TOL and {"teleop", "autonomous", "hold"} <= seen
+
+
+def test_compiled_tick_matches_numpy_with_force_on_the_gripper_only():
+    # autonomous and replay with a full reference: the arm joints on the position law, the gripper on 4ch
+    cfg = _with_crossing_planes(load_robot_config("omx"))
+    worst, seen, _, _ = _run(cfg, 3_000, seed=6, switch_every=250, force_joints=("gripper",))
+    assert {"autonomous", "replay"} <= seen and worst <= TOL
 
 
 def test_compiled_tick_matches_numpy_with_model_compensation():

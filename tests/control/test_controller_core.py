@@ -270,3 +270,55 @@ def test_force_first_fields_are_checked(tmp_path, omx_cfg):
     bad.write_text(text.replace("[joints.gripper]\n", "[joints.gripper]\nauto_band = -0.1\n"))
     with pytest.raises(ConfigError, match="joints.gripper.auto_band"):
         load_robot_config(bad)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "c"])
+def test_force_joints_run_the_position_law_on_the_others(omx_cfg, backend):
+    """force_joints = gripper: with a full reference the arm joints get exactly the unilateral law's torque
+    reference (as a position-only reference gives them), the gripper exactly the 4ch law's; the C tick
+    (the one that runs wherever it is built) allocates nothing."""
+    from services.arm_driver.control import fast
+
+    if backend == "c" and fast._pairfast is None:
+        pytest.skip("the C extension is not built here")
+    rng = np.random.default_rng(7)
+    fp = np.array([0.1, -0.2, 0.3, 0.2, 0.0])  # clear of every wall and keep-out plane
+    lp = fp + rng.normal(0, 0.02, 5)
+    lc, fc = rng.normal(0, 0.1, 5), rng.normal(0, 0.1, 5)
+    ref = (fp + rng.normal(0, 0.05, 5), rng.normal(0, 0.3, 5), rng.normal(0, 0.2, 5))
+
+    def tau_ref(force_joints, position_only: bool = False) -> np.ndarray:  # noqa: ANN001
+        ctl = PairController(omx_cfg, backend=backend)
+        ctl.set_force_joints(force_joints)
+        _step_n(ctl, 20, lp, lc, fp, fc)
+        ctl.set_mode("autonomous", position_only=position_only)
+        ctl.set_reference(*ref)
+        ctl.step(lp, lc, fp, fc)
+        return ctl.tau_ref[1].copy()
+
+    four_ch, position, grip = tau_ref(None), tau_ref(None, position_only=True), tau_ref(("gripper",))
+    assert np.array_equal(grip[:4], position[:4])
+    assert grip[4] == four_ch[4]
+    assert not np.allclose(four_ch[:4], position[:4])  # the two laws differ here, so the check can fail
+    assert np.array_equal(tau_ref(list(omx_cfg.joints)), four_ch)  # every joint named: the paper's law
+    assert np.array_equal(tau_ref(("gripper",), position_only=True), position)  # position-only wins
+
+    ctl = PairController(omx_cfg, backend=backend)
+    ctl.set_force_joints(("gripper",))
+    assert ctl.force_joints == ("gripper",)
+    ctl.set_mode("autonomous")
+    ctl.set_reference(*ref)
+    _step_n(ctl, 60, lp, lc, fp, fc)
+    if backend == "c":
+        tracemalloc.start()
+        peak = 0
+        for _ in range(100):
+            tracemalloc.reset_peak()
+            before, _ = tracemalloc.get_traced_memory()
+            ctl.step(lp, lc, fp, fc)
+            peak = max(peak, tracemalloc.get_traced_memory()[1] - before)
+        tracemalloc.stop()
+        assert peak < 250, f"a force-joints tick allocated up to {peak} B"
+    with pytest.raises(ValueError, match=r"force_joints: unknown joint\(s\) 'wrist'.*allowed: j1"):
+        ctl.set_force_joints(("gripper", "wrist"))
+    assert ctl.force_joints == ("gripper",)  # a refused setting leaves the last one

@@ -259,3 +259,40 @@ def test_path_velocity_keeps_the_follower_on_the_angles_when_the_velocity_rows_a
     # brings all of them back inside it
     assert (rms[True] < REPLAY_RMS_RAD).all(), rms[True]
     assert rms[False].min() > REPLAY_RMS_RAD, rms[False]
+
+
+def test_force_on_the_gripper_only_keeps_the_arm_on_the_angles_when_the_arm_torque_rows_are_off() -> None:
+    """A model's arm torque rows regressed with an error, emulated: the teleop leader served as chunks with
+    0.15 N*m added to every arm joint's torque row (the gripper's untouched). Under the 4ch law on every joint
+    the force channel Kf/2*(tau^ + tau_f) answers that error, and the follower's arm settles off the angles it
+    was served; with force on the gripper only (ChunkConfig force_joints), the arm runs the position law on
+    the angles and tracks them, while the gripper still runs the 4ch law: the grasp holds with
+    a contact torque near the one the plain replay gives, and the episode succeeds."""
+    from services.arm_driver.config import ChunkConfig
+
+    ep, _ = ev.teleop_episode("pick_place", "foam_ball", 0, ARM)
+    rms: dict[tuple, np.ndarray] = {}
+    grip: dict[tuple, float] = {}
+    for force_joints in ((), ("gripper",)):
+        rig = ev.EvalRig("pick_place", "foam_ball", ARM, render_size=(72, 128),
+                         chunk_cfg=ChunkConfig(force_joints=force_joints))
+        try:
+            pol = ev.ReplayPolicy(ep, ARM)
+            pol._rows[:, 2, :4] += 0.15
+            trace: dict[str, list] = {}
+            r = rig.run_episode(pol, 0, label="arm-tau-bias", trace=trace, max_s=ep.duration_s + 1.0)
+        finally:
+            rig.close()
+        assert r.law == "bilateral" and r.chunks_rejected == {}
+        fp = np.array(trace["follower_pos"])
+        n = min(len(fp), ep.n_ticks)
+        rms[force_joints] = np.sqrt(((fp[:n] - ep.leader["pos"][:n]) ** 2).mean(axis=0))
+        grip[force_joints] = abs(r.grip_tau_true)
+        if force_joints:
+            assert r.success, r.failure
+    arm = slice(0, 4)
+    assert (rms[("gripper",)][arm] < REPLAY_RMS_RAD).all(), rms[("gripper",)]
+    assert rms[()][arm].max() > REPLAY_RMS_RAD, rms[()]
+    teleop_tau = np.abs(ep.follower["tau"][:, -1])
+    teleop_grip = float(np.median(teleop_tau[teleop_tau > 0.05]))  # the teleop follower's, while it squeezed
+    assert 0.7 * teleop_grip < grip[("gripper",)] < 1.3 * teleop_grip, (grip, teleop_grip)

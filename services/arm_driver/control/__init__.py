@@ -14,6 +14,8 @@ API
     ctl.set_mode("teleop")              # MODES: idle teleop autonomous unilateral hold replay estop
     ctl.set_mode("autonomous", position_only=True)          # the executor for position-only policies
     ctl.set_reference(pos, vel, tau)    # predicted / recorded leader state (autonomous, replay)
+    ctl.set_force_joints(["gripper"])   # only these joints on the 4ch law with a full reference, the others
+                                        # on the position law (None: every joint, the paper's law)
     i_l, i_f = ctl.step(leader_pos, leader_cur, follower_pos, follower_cur, dt=None)
                                         # Goal_Current of both arms (A); views, valid until the next step
     ctl.leader.pos / .vel / .tau / .tau_dis / .tau_m / .i_cmd   # live estimate views (and ctl.follower)

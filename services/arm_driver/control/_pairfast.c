@@ -36,6 +36,7 @@ enum { C_NONE, C_DOB, C_GRAV };
     X(y_rfob, 2) X(g_v, 2) X(g_dob, 2) X(g_rfob, 2) X(j_n, 2) X(k_t_obs, 2) X(tau_ref, 2) X(comp, 2)           \
     X(out, 2) X(blend_from, 2) X(blend_off, 2) X(hold_pos, 2) X(hold_kp, 2) X(hold_kd, 2) X(k_t, 2)           \
     X(ref_pos, 1) X(ref_vel, 1) X(ref_tau, 1) X(kp, 1) X(kd, 1) X(kf, 1) X(auto_band, 1) X(auto_give, 1)      \
+    X(position_law, 1)                                                                                       \
     X(grav, 2) X(fric, 2) X(total, 2) X(grav_a, 0) X(grav_b, 0) X(grav_c, 2) X(grav_s, 2) X(fc, 2) X(fv, 2)   \
     X(inv_eps, 2) X(lim_mid, 2) X(lim_half, 2) X(lim_reserve, 2) X(tau_cap, 2) X(two_a_brake, 2) X(vel_limit, 2)                \
     X(current_limit, 2) X(active, 2) X(braking, 2) X(coupling, 0)
@@ -189,6 +190,17 @@ static void law_pd(Kernel *k, int row, const double *target, const double *targe
     }
 }
 
+/* law_pd on the follower row, only where position_law is set (pair.py: np.putmask) */
+static void law_pd_where(Kernel *k, const double *target, const double *target_vel) {
+    const int n = k->n;
+    for (int j = 0; j < n; j++) {
+        if (k->position_law[j] == 0.0) continue;
+        double u = (target[j] - k->pos[n + j]) * k->hold_kp[n + j];
+        double w = (target_vel[j] - k->vel[n + j]) * k->hold_kd[n + j];
+        k->tau_ref[n + j] = k->j_n[n + j] * (u + w);
+    }
+}
+
 static void zero_row(Kernel *k, double *a, int row) { memset(a + row * k->n, 0, sizeof(double) * k->n); }
 
 static void law(Kernel *k) {
@@ -198,7 +210,10 @@ static void law(Kernel *k) {
     case M_AUTONOMOUS:
     case M_REPLAY:
         if (k->position_only) law_pd(k, 1, k->ref_pos, k->ref_vel);
-        else law_bilateral(k, k->ref_pos, k->ref_vel, k->ref_tau, 1);
+        else {
+            law_bilateral(k, k->ref_pos, k->ref_vel, k->ref_tau, 1);
+            law_pd_where(k, k->ref_pos, k->ref_vel); /* joints outside force_joints: the position law */
+        }
         zero_row(k, k->tau_ref, 0);
         break;
     case M_UNILATERAL:

@@ -95,6 +95,7 @@ class CompiledPairController(PairController):
             "hold_kd": self.hold_kd, "k_t": self.k_t,
             "ref_pos": self.ref_pos, "ref_vel": self.ref_vel, "ref_tau": self.ref_tau, "kp": self.kp,
             "kd": self.kd, "kf": self.kf, "auto_band": self.auto_band, "auto_give": self._auto_give,
+            "position_law": self.position_law,
             "grav": m.grav, "fric": m.fric, "total": m.total, "grav_a": np.ascontiguousarray(m.a),
             "grav_b": np.ascontiguousarray(m.b), "grav_c": m.c, "grav_s": m.s, "fc": m.fc, "fv": m.fv,
             "inv_eps": m.inv_eps, "lim_mid": lim.mid, "lim_half": lim.half, "lim_reserve": lim.reserve,

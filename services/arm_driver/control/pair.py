@@ -17,6 +17,11 @@ Mode laws (DESIGN 5), with tau_ref = J_n * acceleration reference and u = Kp*(th
                 guessed, not the force it predicted. In the 4ch law the leader's position is itself
                 force-driven; softening the coupling near the reference lets Kf/2*(tau^ + tau_f) set the
                 squeeze, with position as a bound against a runaway close or open.
+                Force joints (set_force_joints; default every joint, the paper's law): the joints left out
+                run the unilateral law below toward (th^, v^) in place of the 4ch law, as position-only chunks
+                run every joint. Why: a policy's arm angles are a position plan, and the 4ch follower law
+                tracks them with half the position law's stiffness and a force channel that answers every
+                regression error of tau^ on an arm joint; the grip is where the predicted force decides.
     replay      as autonomous (the reference comes from a recorded episode)
     unilateral  follower J_n*(Kp_h*(th_l - th_f) + Kd_h*(v_l - v_f)) + DOB; leader gravity compensation.
                 With position_only=True in autonomous, the reference replaces th_l (position-only policies).
@@ -97,6 +102,12 @@ class PairController:
         self._auto_lo = -self.auto_band  # made once: the tick must not allocate
         self._auto_give = 1.0 - cfg.array("auto_soft")  # fraction of the in-band error the law ignores
         self._auto_any = bool(np.any((self.auto_band > 0) & (self._auto_give > 0)))
+        # 1.0 on joints that run the position law in place of the 4ch law (set_force_joints); float64 for the
+        # C tick, the bool twin for np.putmask, which does not allocate (np.copyto(where=) does)
+        self.position_law = np.zeros(n)
+        self._position_law_b = np.zeros(n, dtype=bool)
+        self._position_law_any = False
+        self._t_pd = np.zeros(n)
         self.hold_kp, self.hold_kd = rows("hold_kp"), rows("hold_kd")
         self.k_t = rows("k_t")
         self.mode = "idle"
@@ -146,6 +157,26 @@ class PairController:
         self._blend_pending = self.ticks > 0
         self.mode = mode
         self.position_only = position_only
+
+    def set_force_joints(self, joints: tuple[str, ...] | list[str] | None) -> None:
+        """The joints a full (pos, vel, tau) reference drives with the 4ch law in autonomous and replay; the
+        others run the position law toward its angles and velocities. None or empty: every joint (the paper's
+        law). Raises ValueError naming an unknown joint."""
+        names = tuple(self.cfg.joints)
+        chosen = tuple(joints or ())
+        unknown = [j for j in chosen if j not in names]
+        if unknown:
+            raise ValueError(f"force_joints: unknown joint(s) {', '.join(map(repr, unknown))} "
+                             f"(allowed: {', '.join(names)})")
+        for i, name in enumerate(names):
+            self.position_law[i] = 1.0 if chosen and name not in chosen else 0.0
+        np.not_equal(self.position_law, 0.0, out=self._position_law_b)
+        self._position_law_any = bool(self._position_law_b.any())
+
+    @property
+    def force_joints(self) -> tuple[str, ...]:
+        """The joints the 4ch law drives in autonomous and replay with a full reference."""
+        return tuple(j for j, p in zip(self.cfg.joints, self._position_law_b, strict=True) if not p)
 
     def set_reference(self, pos: np.ndarray, vel: np.ndarray, tau: np.ndarray) -> None:
         """The predicted (autonomous) or recorded (replay) leader state for this tick; copied, not kept."""
@@ -228,8 +259,10 @@ class PairController:
         np.negative(ref_f, out=ref_f)
         ref_f -= f
 
-    def _pd(self, row: int, target: np.ndarray, target_vel: np.ndarray | None) -> None:
-        """Position PD in the acceleration domain: tau_ref = J_n*(Kp_h*(target - th) + Kd_h*(v_t - v))."""
+    def _pd(self, row: int, target: np.ndarray, target_vel: np.ndarray | None,
+            out: np.ndarray | None = None) -> None:
+        """Position PD in the acceleration domain: tau_ref = J_n*(Kp_h*(target - th) + Kd_h*(v_t - v)), into
+        `out` (default: the row of tau_ref)."""
         rv, u, w = self._rv, self._u, self._w
         np.subtract(target, rv["pos"][row], out=u)
         u *= rv["hkp"][row]
@@ -239,7 +272,7 @@ class PairController:
             np.subtract(target_vel, rv["vel"][row], out=w)
         w *= rv["hkd"][row]
         u += w
-        np.multiply(rv["jn"][row], u, out=rv["ref"][row])
+        np.multiply(rv["jn"][row], u, out=rv["ref"][row] if out is None else out)
 
     def _law(self) -> None:
         rv, mode = self._rv, self.mode
@@ -250,6 +283,9 @@ class PairController:
                 self._pd(FOLLOWER, self.ref_pos, self.ref_vel)
             else:
                 self._bilateral(self.ref_pos, self.ref_vel, self.ref_tau, force_first=True)
+                if self._position_law_any:
+                    self._pd(FOLLOWER, self.ref_pos, self.ref_vel, out=self._t_pd)
+                    np.putmask(rv["ref"][FOLLOWER], self._position_law_b, self._t_pd)
             np.copyto(rv["ref"][LEADER], self._zeros)
         elif mode == "unilateral":
             self._pd(FOLLOWER, rv["pos"][LEADER], rv["vel"][LEADER])
