@@ -50,17 +50,28 @@ class Execution:
     # 1: full chunks run with their angle rows' derivative as the velocity reference (ChunkConfig
     # path_velocity); 0: with their own velocity rows, as the paper's follower law takes them
     path_velocity: float = 0.0
+    # 1: full chunks drive only the gripper with the 4ch law and the arm joints with the position law on
+    # their angles (ChunkConfig force_joints = GRIPPER_FORCE_JOINTS); 0: every joint with the 4ch law
+    gripper_force_only: float = 0.0
 
     def to_dict(self) -> dict[str, float]:
-        # path_velocity only when on: an execution written before it existed keeps its dict (and the ids
+        # the options only when on: an execution written before they existed keeps its dict (and the ids
         # and ledger keys made from it)
-        return {k: float(v) for k, v in asdict(self).items() if k != "path_velocity" or v}
+        return {k: float(v) for k, v in asdict(self).items() if k not in _OPTIONS or v}
+
+    @property
+    def force_joints(self) -> tuple[str, ...]:
+        """ChunkConfig.force_joints for this execution (empty: every joint)."""
+        return GRIPPER_FORCE_JOINTS if self.gripper_force_only else ()
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Execution:
         known = set(cls.__dataclass_fields__)
         return cls(**{k: float(v) for k, v in d.items() if k in known})
 
+
+_OPTIONS = ("path_velocity", "gripper_force_only")  # off unless asked; left out of to_dict when off
+GRIPPER_FORCE_JOINTS = ("gripper",)  # the gripper joint's name in every robot config (common/robots)
 
 # ACT's temporal ensembling at one chunk per 0.1 s (m = 0.1 per chunk is ACT's 0.01 per step), as `biact demo`
 # deploys it: without it a tiny k = 100 Bi-ACT executes only the first, most lagging rows of every plan.

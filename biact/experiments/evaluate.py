@@ -483,22 +483,29 @@ class CheckpointSpec:
     chunks: dict[str, Any] = field(default_factory=dict)  # the chunk execution it ran with (ChunkConfig)
 
 
+def chunk_config(execution: dict[str, float]) -> Any:
+    """The arm driver's ChunkConfig that runs an execution (policy_server.variants.Execution as a dict, as
+    checkpoints and the experiments' ledgers keep it)."""
+    from common.chunk_schedule import ChunkSchedule
+    from policy_server.variants import Execution
+    from services.arm_driver.config import ChunkConfig
+
+    ex = Execution.from_dict(execution)
+    return ChunkConfig(blend_s=ex.blend_s, ensemble_m=ex.ensemble_m, path_velocity=bool(ex.path_velocity),
+                       force_joints=ex.force_joints, schedule=ChunkSchedule(ex.replan_s, ex.threshold))
+
+
 def execution_for(meta: dict[str, Any] | None, chunk_cfg: Any = None, schedule: Any = None,
                   source: str = "--checkpoint") -> Any:
     """The ChunkConfig a checkpoint (its config.json `meta`; None: the replay policy) is evaluated with:
     `chunk_cfg` when given (a deployment's rig table), else the checkpoint's recommended execution, else the
     driver's defaults; `schedule` overrides the schedule. A recurrent checkpoint must re-plan at its step."""
-    from common.chunk_schedule import ChunkSchedule
     from services.arm_driver.config import ChunkConfig
 
     cfg = chunk_cfg
     if cfg is None:
         rec = (meta or {}).get("execution")
-        cfg = ChunkConfig()
-        if rec:
-            cfg = dataclasses.replace(cfg, blend_s=float(rec["blend_s"]), ensemble_m=float(rec["ensemble_m"]),
-                                      path_velocity=bool(rec.get("path_velocity", 0.0)),
-                                      schedule=ChunkSchedule(float(rec["replan_s"]), float(rec["threshold"])))
+        cfg = chunk_config(rec) if rec else ChunkConfig()
     if schedule is not None:
         cfg = dataclasses.replace(cfg, schedule=schedule)
     if meta and meta.get("recurrent"):

@@ -142,10 +142,12 @@ def test_bad_parameters_are_refused():
         ChunkExecutor(J, timeout_s=0)
 
 
-def test_an_execution_without_path_velocity_keeps_its_dict_and_id():
-    """Executions written before path_velocity existed (checkpoints' config.json, the unimanual ledger's
-    trial keys) must read back and name the same; one with it on is another execution, and says so."""
-    from biact.experiments.unimanual.trials import chunk_config, execution_id
+def test_an_execution_without_its_options_keeps_its_dict_and_id():
+    """Executions written before path_velocity and gripper_force_only existed (checkpoints' config.json, the
+    unimanual ledger's trial keys) must read back and name the same; one with an option on is another
+    execution, and says so."""
+    from biact.experiments.evaluate import chunk_config
+    from biact.experiments.unimanual.trials import execution_id
     from policy_server.variants import ACT_EXECUTION, Execution
 
     old = {"replan_s": 0.1, "threshold": 0.5, "blend_s": 0.05, "ensemble_m": 0.1}
@@ -157,3 +159,9 @@ def test_an_execution_without_path_velocity_keeps_its_dict_and_id():
     assert execution_id(on).startswith("m0.1_r0.1_pv_") and execution_id(on) != execution_id(ACT_EXECUTION)
     assert chunk_config(on.to_dict()).path_velocity is True
     assert chunk_config(old).path_velocity is False
+    grip = Execution.from_dict({**old, "gripper_force_only": 1.0})
+    assert grip.to_dict() == {**old, "gripper_force_only": 1.0}
+    assert execution_id(grip).startswith("m0.1_r0.1_grip_")
+    assert execution_id(grip) != execution_id(ACT_EXECUTION)
+    assert chunk_config(grip.to_dict()).force_joints == ("gripper",)
+    assert chunk_config(old).force_joints == ()

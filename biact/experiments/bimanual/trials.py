@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from biact.experiments.evaluate import EvalRig, ReplayPolicy
-from biact.experiments.unimanual.trials import chunk_config, execution_id
+from biact.experiments.evaluate import EvalRig, ReplayPolicy, chunk_config
+from biact.experiments.unimanual.trials import execution_id
 from common.errors import BiactError
 from policy_server.variants import Execution
 

@@ -141,7 +141,7 @@ def select(out: Path, preset: Any, variants: tuple[str, ...], workers: int, say:
     training seed's checkpoint: the most full successes, the first (prior default) candidate on a tie."""
     from biact.experiments.unimanual.presets import DEMO_OBJECTS
     from biact.experiments.unimanual.protocol import Ledger, validation_seeds, write_json
-    from biact.experiments.unimanual.trials import TrialGroup, execution_id, run_trials
+    from biact.experiments.unimanual.trials import TrialGroup, describe_execution, execution_id, run_trials
 
     groups, cands = [], {}
     for v in variants:
@@ -169,9 +169,9 @@ def select(out: Path, preset: Any, variants: tuple[str, ...], workers: int, say:
         best = max(range(len(rows)), key=lambda i: (rows[i]["success"], -i))
         chosen[v] = {"execution": rows[best]["execution"], "execution_id": rows[best]["execution_id"],
                      "candidates": rows}
-        txt = ", ".join(f"m={r['execution']['ensemble_m']:g}: {r['success']}/{r['n']}" for r in rows)
-        say(f"  {v}: {txt if len(rows) > 1 else 'one candidate'} -> ensemble_m "
-            f"{rows[best]['execution']['ensemble_m']:g}, replan {rows[best]['execution']['replan_s']:g} s")
+        txt = "; ".join(f"{describe_execution(r['execution'])}: {r['success']}/{r['n']}" for r in rows)
+        won = describe_execution(rows[best]["execution"])
+        say(f"  {v}: {txt if len(rows) > 1 else 'one candidate'} -> {won}")
     old = _read_json(out / "selection.json")
     write_json(out / "selection.json", {**old, **chosen})
     return chosen
@@ -214,6 +214,7 @@ def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str]
     from biact.experiments.unimanual import torque
     from biact.experiments.unimanual.presets import DEMO_OBJECTS
     from biact.experiments.unimanual.protocol import Ledger, write_json
+    from biact.experiments.unimanual.trials import describe_execution
     trials = [t for t in Ledger(out / "test_trials.jsonl")
               if t["variant"] in variants and t["object"] in objects
               and int(t["train_seed"]) < preset.train_seeds]
@@ -243,10 +244,7 @@ def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str]
               f"+-{' / '.join(f'{j * 1e3:.0f}' for j in jitters)} mm of the pick centre per axis, any "
               "yaw). 'paper' is the paper's Pick/Move/Place/Total for the same cell. Forces: median over "
               "the cell's trials. Executions chosen on validation seeds " + ", ".join(
-                  f"{v}: ensemble_m {sel[v]['execution']['ensemble_m']:g}, "
-                  f"replan {sel[v]['execution']['replan_s']:g} s"
-                  + (", velocity from the angle rows" if sel[v]['execution'].get('path_velocity') else "")
-                  for v in variants if v in sel) + ".")
+                  f"{v}: {describe_execution(sel[v]['execution'])}" for v in variants if v in sel) + ".")
     md = rep.markdown(summary, variants, header)
     (out / "results.md").write_text(md)
     rep.plot(summary, variants, order, out / "results.png",

@@ -32,9 +32,10 @@ PROTOCOL_START_JITTER = 0.025
 DEMO_OBJECTS = ("foam_ball", "softball")  # the paper's training objects
 
 
-def _ensembling(*ms: float, path_velocity: bool = False) -> tuple[Execution, ...]:
+def _ensembling(*ms: float, path_velocity: bool = False, gripper_force_only: bool = False
+                ) -> tuple[Execution, ...]:
     return tuple(Execution(ACT_EXECUTION.replan_s, ACT_EXECUTION.threshold, ACT_EXECUTION.blend_s, m,
-                           path_velocity=float(path_velocity))
+                           path_velocity=float(path_velocity), gripper_force_only=float(gripper_force_only))
                  for m in ms)
 
 
@@ -42,6 +43,11 @@ def _ensembling(*ms: float, path_velocity: bool = False) -> tuple[Execution, ...
 # predicted velocity rows are a fraction of its own path's speed, and K_d(v_ref - v) brakes the follower
 # off its angles (docs/force_diagnosis.md). Bi-ACT without force always runs that way (its chunks carry no
 # velocity rows), so this puts both on the same footing; validation decides, the paper's law wins a tie.
+# And its chunks run with the 4ch law on the gripper only, the arm joints on the position law as
+# biact-noforce's run (with the path velocity, as the position law takes it): the diagnosis found the 4ch
+# follower law on the arm joints, half as stiff as the position law and answering every error of the
+# predicted arm torques, keeps the follower's arm off the predicted path; the grip is where force decides.
+_GRIPPER_FORCE = dict(path_velocity=True, gripper_force_only=True)
 
 
 @dataclass(frozen=True)
@@ -83,6 +89,7 @@ PRESETS: dict[str, Preset] = {
             "fast", "tiny", (64, 112), (128, 224), 50,
             steps={"biact": 4000, "biact-noforce": 4000, "lstm": 600},
             overrides={"lstm": {"batch_size": 8, "seq_len": 50}},
+            # _GRIPPER_FORCE lost validation on this preset's checkpoints (docs/choices.md): not asked again
             candidates={"biact": _ensembling(0.1, 0.02) + _ensembling(0.1, path_velocity=True),
                         "biact-noforce": _ensembling(0.1, 0.02)},
         ),
@@ -92,7 +99,8 @@ PRESETS: dict[str, Preset] = {
             # the LSTM sees every 100 Hz frame of its windows: 8 streams x 50 steps x 2 cameras per step
             overrides={"lstm": {"batch_size": 8, "seq_len": 50, "lr": 1e-4, "lr_backbone": 1e-5}},
             val_trials=20,
-            candidates={"biact": _ensembling(0.1, 0.02, 0.3) + _ensembling(0.1, path_velocity=True),
+            candidates={"biact": _ensembling(0.1, 0.02, 0.3) + _ensembling(0.1, path_velocity=True)
+                        + _ensembling(0.1, 0.02, 0.3, **_GRIPPER_FORCE),
                         "biact-noforce": _ensembling(0.1, 0.02, 0.3)},
             device="auto", workers=4, train_workers=1, max_s=15.0,
         ),

@@ -33,8 +33,17 @@ log = logging.getLogger("biact.unimanual")
 def execution_id(ex: Execution) -> str:
     """A short stable name of an execution setting (ledger keys, trace file names)."""
     body = json.dumps(ex.to_dict(), sort_keys=True)
-    pv = "pv_" if ex.path_velocity else ""
-    return f"m{ex.ensemble_m:g}_r{ex.replan_s:g}_{pv}" + hashlib.sha256(body.encode()).hexdigest()[:6]
+    opts = ("pv_" if ex.path_velocity else "") + ("grip_" if ex.gripper_force_only else "")
+    return f"m{ex.ensemble_m:g}_r{ex.replan_s:g}_{opts}" + hashlib.sha256(body.encode()).hexdigest()[:6]
+
+
+def describe_execution(execution: dict[str, float]) -> str:
+    """An execution in words, for logs and the table's header."""
+    ex = Execution.from_dict(execution)
+    return (f"ensemble_m {ex.ensemble_m:g}, replan {ex.replan_s:g} s"
+            + (", velocity from the angle rows" if ex.path_velocity else "")
+            + (", 4ch law on the gripper only (arm joints on the position law)"
+               if ex.gripper_force_only else ""))
 
 
 @dataclass
@@ -59,15 +68,6 @@ class TrialGroup:
         return execution_id(Execution.from_dict(self.execution))
 
 
-def chunk_config(execution: dict[str, float]) -> Any:
-    from common.chunk_schedule import ChunkSchedule
-    from services.arm_driver.config import ChunkConfig
-
-    ex = Execution.from_dict(execution)
-    return ChunkConfig(blend_s=ex.blend_s, ensemble_m=ex.ensemble_m, path_velocity=bool(ex.path_velocity),
-                       schedule=ChunkSchedule(ex.replan_s, ex.threshold))
-
-
 def _worker_init() -> None:
     import torch
 
@@ -78,7 +78,7 @@ def _worker_init() -> None:
 
 def run_group(g: TrialGroup, report: Callable[[dict[str, Any]], None]) -> int:
     """Run a group's trials (in a worker process or here); report(record) after each. Returns the count."""
-    from biact.experiments.evaluate import EvalRig, check_compatible, execution_for, load_runner
+    from biact.experiments.evaluate import EvalRig, check_compatible, chunk_config, execution_for, load_runner
 
     if g.objects_file:
         from sim.object_file import register_objects_file
