@@ -71,11 +71,14 @@ class BasicBlock(nn.Module):
 
 
 class ResNet18(nn.Module):
-    """Feature extractor: images [B, 3, H, W] (ImageNet-normalized) -> features [B, 8w, ceil(H/32),
-    ceil(W/32)]."""
+    """Feature extractor: images [B, 3, H, W] (ImageNet-normalized) -> features [B, 8w, ceil(H/s),
+    ceil(W/s)] with output stride s = 32 (ResNet18's) or 16 (the last stage at stride 1; the parameters are
+    the same, so ImageNet weights still copy in)."""
 
-    def __init__(self, width: int = 64) -> None:
+    def __init__(self, width: int = 64, stride: int = 32) -> None:
         super().__init__()
+        if stride not in (16, 32):
+            raise ValueError(f"ResNet18 output stride {stride}: allowed 16, 32")
         self.width = width
         self.conv1 = nn.Conv2d(3, width, 7, 2, 3, bias=False)
         self.bn1 = FrozenBatchNorm2d(width)
@@ -84,8 +87,8 @@ class ResNet18(nn.Module):
         chans = [width, 2 * width, 4 * width, 8 * width]
         c_in = width
         for i, c in enumerate(chans):
-            stride = 1 if i == 0 else 2
-            setattr(self, f"layer{i + 1}", nn.Sequential(BasicBlock(c_in, c, stride), BasicBlock(c, c, 1)))
+            s = 1 if i == 0 or (i == 3 and stride == 16) else 2
+            setattr(self, f"layer{i + 1}", nn.Sequential(BasicBlock(c_in, c, s), BasicBlock(c, c, 1)))
             c_in = c
         self.out_channels = chans[-1]
         for m in self.modules():

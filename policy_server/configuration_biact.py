@@ -26,6 +26,7 @@ PRESETS = ("paper", "tiny")
 RECURRENT_CUSHION_ROWS = 5
 LR_SCHEDULES = ("constant", "cosine")
 BACKBONES = ("resnet18",)
+BACKBONE_STRIDES = (16, 32)
 
 
 @dataclass
@@ -55,6 +56,9 @@ class BiActConfig:
     dropout: float = 0.1
     backbone: str = "resnet18"
     backbone_width: int = 64  # channels of the ResNet stem; 64 is the real ResNet18, tiny narrows it
+    # output stride of the image features: 32 is ResNet18's; 16 runs its last stage at stride 1, so a small
+    # image keeps a finer token grid (64x112: 4x7 tokens per camera instead of 2x4)
+    backbone_stride: int = 32
     pretrained_backbone: bool = True  # ImageNet weights when torchvision and its cached weights exist
     lstm_hidden: int = 512  # lstm variant only
     lstm_layers: int = 2  # lstm variant only
@@ -112,6 +116,9 @@ class BiActConfig:
                 raise ValueError(f"{name}={getattr(self, name)!r}: must be >= 1")
         if self.backbone_width < 8 or self.backbone_width % 8 != 0:
             raise ValueError(f"backbone_width={self.backbone_width}: must be a multiple of 8, >= 8")
+        if self.backbone_stride not in BACKBONE_STRIDES:
+            raise ValueError(f"backbone_stride={self.backbone_stride}: allowed "
+                             f"{', '.join(map(str, BACKBONE_STRIDES))}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout={self.dropout}: must be in [0, 1)")
         if self.lr <= 0 or self.lr_backbone < 0 or self.weight_decay < 0 or self.kl_weight < 0:

@@ -87,9 +87,9 @@ class ImageTokenizer(nn.Module):
     images uint8 [B, N, H, W, 3] (RGB) -> tokens [B, N*h*w, d], pos [B, N*h*w, d].
     """
 
-    def __init__(self, n_cams: int, d: int, width: int) -> None:
+    def __init__(self, n_cams: int, d: int, width: int, stride: int = 32) -> None:
         super().__init__()
-        self.backbone = ResNet18(width)
+        self.backbone = ResNet18(width, stride)
         self.proj = nn.Conv2d(self.backbone.out_channels, d, 1)
         self.cam_embed = nn.Embedding(n_cams, d)
         self.register_buffer("img_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)

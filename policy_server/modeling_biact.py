@@ -43,7 +43,7 @@ class BiActNet(nn.Module):
         self.vae_latent = nn.Linear(d, 2 * cfg.latent_dim)
         self.register_buffer("vae_pos", sine_table_1d(2 + k, d)[None], persistent=False)
         # main encoder: [z, state, image tokens]
-        self.images = ImageTokenizer(len(cfg.cameras), d, cfg.backbone_width)
+        self.images = ImageTokenizer(len(cfg.cameras), d, cfg.backbone_width, cfg.backbone_stride)
         self.latent_in = nn.Linear(cfg.latent_dim, d)
         self.state_in = nn.Linear(cfg.state_dim, d)
         self.token_pos = nn.Embedding(2, d)  # learned positions of the z and state tokens

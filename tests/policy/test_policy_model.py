@@ -257,3 +257,28 @@ def test_frame_lag_augmentation_shows_older_frames_on_the_training_split_only():
     assert all((a == s[0]).all() for a, s in zip(first, shown.values(), strict=True))
     with pytest.raises(ValueError, match="frame_lag_max"):
         BiActConfig.tiny(frame_lag_max=-1)
+
+
+def test_backbone_stride_16_doubles_the_token_grid_with_the_same_parameters(tmp_path, episodes):
+    """backbone_stride 16 runs ResNet18's last stage at stride 1: the same parameters (ImageNet weights still
+    copy in), a token grid twice as fine each way, and a checkpoint that loads back with it; an unknown
+    stride is refused naming the field."""
+    from policy_server.backbone import ResNet18
+
+    x = torch.zeros(1, 3, 64, 112)
+    coarse, fine = ResNet18(16), ResNet18(16, stride=16)
+    assert coarse(x).shape[2:] == (2, 4) and fine(x).shape[2:] == (4, 7)
+    assert [p.shape for p in coarse.parameters()] == [p.shape for p in fine.parameters()]
+    cfg = BiActConfig.tiny(image_size=IMAGE, chunk_size=4, backbone_stride=16).with_robot(
+        arms=episodes[0].arms, joints=episodes[0].joints, cameras=sorted(episodes[0].images))
+    policy = get_variant("biact").load_class()(cfg)
+    tokens, _ = policy.net.images(torch.zeros((1, len(cfg.cameras), *IMAGE, 3), dtype=torch.uint8))
+    h, w = (-(-s // 16) for s in IMAGE)
+    assert tokens.shape[1] == len(cfg.cameras) * h * w
+    save_checkpoint(tmp_path / "ck", policy)
+    assert read_config(tmp_path / "ck")["policy"]["backbone_stride"] == 16
+    back, _ = load_policy(tmp_path / "ck")
+    zeros = torch.zeros((1, len(cfg.cameras), *IMAGE, 3), dtype=torch.uint8)
+    assert back.net.images(zeros)[0].shape == tokens.shape
+    with pytest.raises(ValueError, match="backbone_stride=8: allowed 16, 32"):
+        BiActConfig.tiny(backbone_stride=8)
