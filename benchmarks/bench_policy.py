@@ -11,6 +11,10 @@ forward's FLOPs at this machine's measured matmul rate. With --device cuda: eage
 + CUDA graph (and torch.compile with --compile). Targets: >= 200 Hz on an H100 (the paper ran at 70 Hz); on
 CPU the best engine <= 0.5x LeRobot's latency (issue 16).
 
+Recurrent step (`lstm`, the paper's baseline, stepped at 100 Hz): one step with its hidden state carried, at
+batch 1, eager against the ONNX Runtime export the runner uses on a CPU (engines.prepare_step), at the fast
+preset's size (tiny, 2 cameras at 64x112) and the paper's (2 cameras at 360x640), in alternating rounds.
+
 Training: samples/s of forward + backward + AdamW step for the tiny and paper presets on synthetic episodes
 (policy_server.synthetic), bf16 autocast on CUDA, batch = the preset's.
 
@@ -225,6 +229,56 @@ def bench_inference_cpu(iters: int, cameras: list[int], image: tuple[int, int]) 
     )
 
 
+def bench_recurrent_step(iters: int) -> None:
+    """The lstm variant's step, eager vs exported, in alternating rounds (module docstring)."""
+    import torch
+
+    from policy_server import engines
+    from policy_server.layers import images_to_input
+    from policy_server.variants import get_variant
+
+    rows = []
+    for preset, image in (("tiny", (64, 112)), ("paper", (360, 640))):
+        cfg = _robot_cfg(preset, 2, image, variant="lstm", chunk_size=5)
+        torch.manual_seed(0)
+        policy = get_variant("lstm").load_class()(cfg).eval()
+        rng = np.random.default_rng(0)
+        imgs = rng.integers(0, 256, size=(2, 2, *image, 3), dtype=np.uint8)
+        policy.backbone_.calibrate(images_to_input(torch.from_numpy(imgs), policy.img_mean, policy.img_std))
+        try:
+            step = engines.prepare_step(policy)
+        except Exception as exc:  # noqa: BLE001 - a benchmark reports what it cannot run
+            print(f"  {preset}: onnxruntime step not available ({type(exc).__name__}: {exc})", flush=True)
+            continue
+        state = rng.normal(size=(1, cfg.state_dim)).astype(np.float32)
+        im = imgs[:1]
+        h, c = step.zero_state(1)
+        s_t, im_t, hid = torch.from_numpy(state), torch.from_numpy(im), None
+        times: dict[str, list[float]] = {"eager": [], "onnxruntime": []}
+        with torch.inference_mode():
+            for k in range(iters + 1):
+                t = time.perf_counter()
+                _, hid = policy.predict_step(s_t, im_t, hid)
+                t1 = time.perf_counter()
+                _, h, c = step(state, im, h, c)
+                t2 = time.perf_counter()
+                if k:  # the first round warms both up
+                    times["eager"].append((t1 - t) * 1e3)
+                    times["onnxruntime"].append((t2 - t1) * 1e3)
+        base = float(np.median(times["eager"]))
+        for name, t in times.items():
+            med = float(np.median(t))
+            rows.append([f"lstm {preset}, 2 cam {image[1]}x{image[0]}", name, iters, f"{med:.2f}",
+                         f"{np.percentile(t, 25):.2f}-{np.percentile(t, 75):.2f}", f"{min(t):.2f}",
+                         f"{med / base:.2f}", "-" if name == "eager" else f"{step.check_error:.1e}"])
+    print_table(
+        f"Recurrent step at batch 1 with the hidden state carried (torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads; alternating rounds; a 100 Hz policy has 10 ms per step)",
+        ["model", "engine", "rounds", "median ms", "p25-p75 ms", "min ms", "x eager", "max err / scale"],
+        rows,
+    )
+
+
 def bench_inference(
     device: str, iters: int, cameras: list[int], image: tuple[int, int], compile_: bool
 ) -> None:
@@ -351,6 +405,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, help="torch intra-op threads on CPU (default: torch's)")
     p.add_argument("--skip-inference", action="store_true")
     p.add_argument("--skip-training", action="store_true")
+    p.add_argument("--skip-recurrent", action="store_true", help="skip the lstm step (CPU only)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -371,6 +426,8 @@ def run(args: argparse.Namespace) -> int:
         bench_inference(
             args.device, args.iters or (200 if cuda else 8), args.cameras, args.image_size, args.compile
         )
+    if not cuda and not args.skip_recurrent:
+        bench_recurrent_step(args.iters or 50)
     if not args.skip_training and args.train_presets:
         bench_training(args.device, args.train_presets, args.train_steps or (20 if cuda else 2), 2)
     return 0

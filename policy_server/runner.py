@@ -9,8 +9,9 @@ The Zenoh server wraps the same object, so what sim evaluation runs is exactly w
 
 A recurrent checkpoint (the `lstm` variant) keeps a hidden state per stream (the server's streams are its
 rigs): `predict_batch(obs, streams=[...])` steps each stream's state once and `reset(stream)` starts it from
-zeros (policy_server.recurrent says when). Its steps run eagerly in fp32 (one small LSTM step; the engines'
-graph capture and compilation are for stateless chunk models).
+zeros (policy_server.recurrent says when). On a CPU its step runs exported to ONNX Runtime with the hidden
+state as an input and an output (policy_server.engines.prepare_step, checked against eager), else eagerly in
+fp32; mode="eager" keeps it eager.
 """
 
 from __future__ import annotations
@@ -70,6 +71,7 @@ class PolicyRunner:
         self.fields = list(self.cfg.out_fields)
         self.recurrent = bool(getattr(self.policy, "recurrent", False))
         self._hidden: dict[str, tuple[Any, Any]] = {}  # stream -> (h, c), recurrent checkpoints only
+        self._step_engine = self._prepare_step(mode) if self.recurrent else None
         self.joints = {a: self.cfg.joints_of(a) for a in self.cfg.arms}
         n_j = {a: len(v) for a, v in self.joints.items()}
         self._slices: dict[str, slice] = {}
@@ -150,12 +152,41 @@ class PolicyRunner:
         return out
 
 
+    def _prepare_step(self, mode: str) -> Any:
+        """The exported recurrent step (CPU, mode auto or onnxruntime), or None: eager."""
+        if self.engine.device.type != "cpu" or mode not in ("auto", "onnxruntime"):
+            return None
+        from policy_server import engines
+
+        try:
+            step = engines.prepare_step(self.policy)
+        except Exception as exc:  # noqa: BLE001 - an engine that cannot serve falls back, never fails
+            log.log(logging.INFO if isinstance(exc, ImportError) else logging.WARNING,
+                    "recurrent step on onnxruntime unavailable (%s: %s); stepping eagerly",
+                    type(exc).__name__, exc)
+            return None
+        log.info("recurrent step on onnxruntime %s, %d thread(s), export checked over carried steps (max "
+                 "error %.1e of scale)", step.version, step.threads, step.check_error)
+        return step
+
     def _step(self, state: np.ndarray, images: np.ndarray, streams: list[str]) -> np.ndarray:
         """One recurrent step of each stream -> chunks [B, k, Da] (the step's prediction, held)."""
         import torch
 
         if len(set(streams)) != len(streams):
             raise ValueError(f"streams {streams}: one observation per stream and step")
+        k_rows = self.cfg.chunk_size
+        if self._step_engine is not None:
+            eng = self._step_engine
+            zero = eng.zero_state(1)
+            hs = [self._hidden.get(k, zero) for k in streams]
+            h0 = np.concatenate([h for h, _ in hs], axis=1)
+            c0 = np.concatenate([c for _, c in hs], axis=1)
+            s32, im8 = np.ascontiguousarray(state, np.float32), np.ascontiguousarray(images, np.uint8)
+            a, h, c = eng(s32, im8, h0, c0)
+            for i, k in enumerate(streams):
+                self._hidden[k] = (h[:, i:i + 1].copy(), c[:, i:i + 1].copy())
+            return np.broadcast_to(a[:, None, :], (a.shape[0], k_rows, a.shape[1])).copy()
         dev = self.engine.device
         with torch.inference_mode():
             s = torch.from_numpy(np.ascontiguousarray(state, dtype=np.float32)).to(dev)
@@ -168,7 +199,6 @@ class PolicyRunner:
             a, (h, c) = self.policy.predict_step(s, im, hidden)
             for i, k in enumerate(streams):
                 self._hidden[k] = (h[:, i:i + 1].clone(), c[:, i:i + 1].clone())
-            k_rows = self.cfg.chunk_size
             return a[:, None, :].expand(-1, k_rows, -1).float().cpu().numpy()
 
 

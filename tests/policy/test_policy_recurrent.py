@@ -192,3 +192,29 @@ def test_server_keeps_a_state_per_rig_and_resets_it_at_an_episode_start(lstm_ckp
     sub.undeclare()
     server.close()
     time.sleep(0.1)
+
+
+def test_exported_step_serves_what_the_eager_step_serves(lstm_ckpt, episodes):
+    """On a CPU the runner steps a recurrent checkpoint on ONNX Runtime with the hidden state as an input and
+    an output; over an episode, two streams and a reset it serves what the eager step serves."""
+    from policy_server import engines
+
+    if not engines.available("onnxruntime"):
+        pytest.skip("onnxruntime is not installed here")
+    fast, eager = PolicyRunner(lstm_ckpt), PolicyRunner(lstm_ckpt, mode="eager")
+    assert fast._step_engine is not None and eager._step_engine is None
+    ep_a, ep_b = episodes[0], episodes[1]
+    worst = 0.0
+    for t in range(30):
+        if t == 20:  # a new episode on stream a only
+            fast.reset("a")
+            eager.reset("a")
+        for stream, ep in (("a", ep_a), ("b", ep_b)):
+            got = fast.predict(_obs(ep, t), stream=stream).ref["main"]
+            want = eager.predict(_obs(ep, t), stream=stream).ref["main"]
+            worst = max(worst, float(np.abs(got - want).max() / max(np.abs(want).max(), 1e-6)))
+    assert worst < 1e-4, worst
+    both = fast.predict_batch([_obs(ep_a, 30), _obs(ep_b, 30)], streams=["a", "b"])
+    one = eager.predict_batch([_obs(ep_a, 30), _obs(ep_b, 30)], streams=["a", "b"])
+    for g, w in zip(both, one, strict=True):
+        np.testing.assert_allclose(g.ref["main"], w.ref["main"], rtol=1e-4, atol=1e-5)
