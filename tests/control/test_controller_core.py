@@ -250,15 +250,21 @@ def test_force_first_tick_allocates_nothing(omx_cfg):
     lc, fc = rng.normal(0, 0.1, 5), rng.normal(0, 0.1, 5)
     ctl.set_mode("autonomous")
     _step_n(ctl, 60, lp, lc, fp, fc)
+    peak = _peak_tick_alloc(ctl, lp, lc, fp, fc)
+    assert peak < 250, f"a force-first tick allocated up to {peak} B"
+
+
+def _peak_tick_alloc(ctl, lp, lc, fp, fc, ticks: int = 100) -> int:  # noqa: ANN001
+    """The most bytes one tick had allocated at its peak, over `ticks` ticks."""
     tracemalloc.start()
     peak = 0
-    for _ in range(100):
+    for _ in range(ticks):
         tracemalloc.reset_peak()
         before, _ = tracemalloc.get_traced_memory()
         ctl.step(lp, lc, fp, fc)
         peak = max(peak, tracemalloc.get_traced_memory()[1] - before)
     tracemalloc.stop()
-    assert peak < 250, f"a force-first tick allocated up to {peak} B"
+    return peak
 
 
 def test_force_first_fields_are_checked(tmp_path, omx_cfg):
@@ -310,14 +316,7 @@ def test_force_joints_run_the_position_law_on_the_others(omx_cfg, backend):
     ctl.set_reference(*ref)
     _step_n(ctl, 60, lp, lc, fp, fc)
     if backend == "c":
-        tracemalloc.start()
-        peak = 0
-        for _ in range(100):
-            tracemalloc.reset_peak()
-            before, _ = tracemalloc.get_traced_memory()
-            ctl.step(lp, lc, fp, fc)
-            peak = max(peak, tracemalloc.get_traced_memory()[1] - before)
-        tracemalloc.stop()
+        peak = _peak_tick_alloc(ctl, lp, lc, fp, fc)
         assert peak < 250, f"a force-joints tick allocated up to {peak} B"
     with pytest.raises(ValueError, match=r"force_joints: unknown joint\(s\) 'wrist'.*allowed: j1"):
         ctl.set_force_joints(("gripper", "wrist"))

@@ -231,6 +231,21 @@ def test_recurrent_lstm_runs_closed_loop_in_lockstep(ckpt_lstm, tmp_path) -> Non
         ev.execution_for(runner.meta, schedule=ChunkSchedule(replan_s=0.1))
 
 
+def _perturbed_replay(ep, chunk_cfg, perturb) -> tuple:  # noqa: ANN001
+    """The teleop leader of `ep` served as chunks, its rows [T, field, J] changed in place by perturb, run
+    with chunk_cfg: (the episode result, the follower's angles per tick)."""
+    rig = ev.EvalRig("pick_place", "foam_ball", ARM, render_size=(72, 128), chunk_cfg=chunk_cfg)
+    try:
+        pol = ev.ReplayPolicy(ep, ARM)
+        perturb(pol._rows)
+        trace: dict[str, list] = {}
+        r = rig.run_episode(pol, 0, label=perturb.__name__, trace=trace, max_s=ep.duration_s + 1.0)
+    finally:
+        rig.close()
+    assert r.law == "bilateral" and r.chunks_rejected == {}
+    return r, np.array(trace["follower_pos"])
+
+
 def test_path_velocity_keeps_the_follower_on_the_angles_when_the_velocity_rows_are_too_slow() -> None:
     """A model's velocity rows regressed on their own, emulated: the teleop leader served as chunks with its
     velocity rows at a quarter of their recorded value (a tiny Bi-ACT's come out at a fifth to a half of its
@@ -239,20 +254,13 @@ def test_path_velocity_keeps_the_follower_on_the_angles_when_the_velocity_rows_a
     angles' derivative, and the follower tracks the teleop follower as the unperturbed replay does."""
     from services.arm_driver.config import ChunkConfig
 
-    ep, teleop_stages = ev.teleop_episode("pick_place", "foam_ball", 0, ARM)
+    ep, _ = ev.teleop_episode("pick_place", "foam_ball", 0, ARM)
     rms: dict[bool, np.ndarray] = {}
     for path_velocity in (False, True):
-        rig = ev.EvalRig("pick_place", "foam_ball", ARM, render_size=(72, 128),
-                         chunk_cfg=ChunkConfig(path_velocity=path_velocity))
-        try:
-            pol = ev.ReplayPolicy(ep, ARM)
-            pol._rows[:, 1, :] *= 0.25
-            trace: dict[str, list] = {}
-            r = rig.run_episode(pol, 0, label="slow-vel", trace=trace, max_s=ep.duration_s + 1.0)
-        finally:
-            rig.close()
-        assert r.law == "bilateral" and r.chunks_rejected == {}
-        fp = np.array(trace["follower_pos"])
+        def slow(rows: np.ndarray) -> None:
+            rows[:, 1, :] *= 0.25
+
+        _, fp = _perturbed_replay(ep, ChunkConfig(path_velocity=path_velocity), slow)
         n = min(len(fp), ep.n_ticks)
         rms[path_velocity] = np.sqrt(((fp[:n] - ep.follower["pos"][:n]) ** 2).mean(axis=0))
     # every joint falls off the teleop follower by more than the replay tolerance, and path_velocity
@@ -266,25 +274,18 @@ def test_force_on_the_gripper_only_keeps_the_arm_on_the_angles_when_the_arm_torq
     0.15 N*m added to every arm joint's torque row (the gripper's untouched). Under the 4ch law on every joint
     the force channel Kf/2*(tau^ + tau_f) answers that error, and the follower's arm settles off the angles it
     was served; with force on the gripper only (ChunkConfig force_joints), the arm runs the position law on
-    the angles and tracks them, while the gripper still runs the 4ch law: the grasp holds with
-    a contact torque near the one the plain replay gives, and the episode succeeds."""
+    the angles and tracks them, while the gripper still runs the 4ch law: the grasp holds with a contact
+    torque near the teleop follower's, and the episode succeeds."""
     from services.arm_driver.config import ChunkConfig
 
     ep, _ = ev.teleop_episode("pick_place", "foam_ball", 0, ARM)
     rms: dict[tuple, np.ndarray] = {}
     grip: dict[tuple, float] = {}
     for force_joints in ((), ("gripper",)):
-        rig = ev.EvalRig("pick_place", "foam_ball", ARM, render_size=(72, 128),
-                         chunk_cfg=ChunkConfig(force_joints=force_joints))
-        try:
-            pol = ev.ReplayPolicy(ep, ARM)
-            pol._rows[:, 2, :4] += 0.15
-            trace: dict[str, list] = {}
-            r = rig.run_episode(pol, 0, label="arm-tau-bias", trace=trace, max_s=ep.duration_s + 1.0)
-        finally:
-            rig.close()
-        assert r.law == "bilateral" and r.chunks_rejected == {}
-        fp = np.array(trace["follower_pos"])
+        def arm_tau_bias(rows: np.ndarray) -> None:
+            rows[:, 2, :4] += 0.15
+
+        r, fp = _perturbed_replay(ep, ChunkConfig(force_joints=force_joints), arm_tau_bias)
         n = min(len(fp), ep.n_ticks)
         rms[force_joints] = np.sqrt(((fp[:n] - ep.leader["pos"][:n]) ** 2).mean(axis=0))
         grip[force_joints] = abs(r.grip_tau_true)
