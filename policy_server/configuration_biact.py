@@ -57,7 +57,8 @@ class BiActConfig:
     backbone: str = "resnet18"
     backbone_width: int = 64  # channels of the ResNet stem; 64 is the real ResNet18, tiny narrows it
     # output stride of the image features: 32 is ResNet18's; 16 runs its last stage at stride 1, so a small
-    # image keeps a finer token grid (64x112: 4x7 tokens per camera instead of 2x4)
+    # image keeps a finer token grid (64x112: 4x7 tokens per camera instead of 2x4). ACT variants; the lstm
+    # drops the last stage and reads its keypoints at stride 16 whatever this says
     backbone_stride: int = 32
     pretrained_backbone: bool = True  # ImageNet weights when torchvision and its cached weights exist
     lstm_hidden: int = 512  # lstm variant only

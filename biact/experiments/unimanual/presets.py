@@ -43,10 +43,10 @@ def _ensembling(*ms: float, path_velocity: bool = False, gripper_force_only: boo
 # predicted velocity rows are a fraction of its own path's speed, and K_d(v_ref - v) brakes the follower
 # off its angles (docs/force_diagnosis.md). Bi-ACT without force always runs that way (its chunks carry no
 # velocity rows), so this puts both on the same footing; validation decides, the paper's law wins a tie.
-# And its chunks run with the 4ch law on the gripper only, the arm joints on the position law as
-# biact-noforce's run (with the path velocity, as the position law takes it): the diagnosis found the 4ch
-# follower law on the arm joints, half as stiff as the position law and answering every error of the
-# predicted arm torques, keeps the follower's arm off the predicted path; the grip is where force decides.
+# The paper preset also asks for Bi-ACT's chunks with the 4ch law on the gripper only and the arm joints on
+# the position law, as biact-noforce's run (with the path velocity, as the position law takes it): the
+# diagnosis at 2000 steps found the 4ch follower law on the arm joints, half as stiff as the position law
+# and answering every error of the predicted arm torques, keeping the follower's arm off the predicted path.
 _GRIPPER_FORCE = dict(path_velocity=True, gripper_force_only=True)
 
 
