@@ -198,8 +198,9 @@ def trial_figures(pol: LoggedPolicy, trace: dict[str, list]) -> dict[str, float]
     fpos = np.asarray(trace.get("follower_pos", []), dtype=np.float64)
     rpos = np.asarray(trace.get("reference_pos", []), dtype=np.float64)
     out: dict[str, float] = {"chunks": len(pol.chunks)}
-    if len(chunks) and "vel" in pol.runner.fields and chunks.shape[1] > 1:
-        # do the predicted velocity rows agree with the predicted angles' own derivative (arm joints)?
+    if len(chunks) and "vel" in pol.runner.fields and chunks.shape[1] > 1 and not pol.runner.recurrent:
+        # do the predicted velocity rows agree with the predicted angles' own derivative (arm joints)? (Not
+        # for a recurrent model: its chunk is one step held, so its angle rows have no derivative.)
         path = np.diff(chunks[:, :, 0, :GRIPPER], axis=1) / (pol.cfg.dt_ns * 1e-9)
         vel = chunks[:, :-1, 1, :GRIPPER]
         ratio = vel.std(axis=(0, 1)) / np.maximum(path.std(axis=(0, 1)), 1e-9)
