@@ -181,23 +181,14 @@ static void law_bilateral(Kernel *k, const double *lp, const double *lv, const d
     }
 }
 
-static void law_pd(Kernel *k, int row, const double *target, const double *target_vel) {
+/* only: NULL for every joint, else the joints where only[j] != 0 (position_law: pair.py's np.putmask) */
+static void law_pd(Kernel *k, int row, const double *target, const double *target_vel, const double *only) {
     const int n = k->n, o = row * n;
     for (int j = 0; j < n; j++) {
+        if (only && only[j] == 0.0) continue;
         double u = (target[j] - k->pos[o + j]) * k->hold_kp[o + j];
         double w = (target_vel ? target_vel[j] - k->vel[o + j] : -k->vel[o + j]) * k->hold_kd[o + j];
         k->tau_ref[o + j] = k->j_n[o + j] * (u + w);
-    }
-}
-
-/* law_pd on the follower row, only where position_law is set (pair.py: np.putmask) */
-static void law_pd_where(Kernel *k, const double *target, const double *target_vel) {
-    const int n = k->n;
-    for (int j = 0; j < n; j++) {
-        if (k->position_law[j] == 0.0) continue;
-        double u = (target[j] - k->pos[n + j]) * k->hold_kp[n + j];
-        double w = (target_vel[j] - k->vel[n + j]) * k->hold_kd[n + j];
-        k->tau_ref[n + j] = k->j_n[n + j] * (u + w);
     }
 }
 
@@ -209,20 +200,20 @@ static void law(Kernel *k) {
     case M_TELEOP: law_bilateral(k, k->pos, k->vel, k->tau_res, 0); break;
     case M_AUTONOMOUS:
     case M_REPLAY:
-        if (k->position_only) law_pd(k, 1, k->ref_pos, k->ref_vel);
+        if (k->position_only) law_pd(k, 1, k->ref_pos, k->ref_vel, NULL);
         else {
             law_bilateral(k, k->ref_pos, k->ref_vel, k->ref_tau, 1);
-            law_pd_where(k, k->ref_pos, k->ref_vel); /* joints outside force_joints: the position law */
+            law_pd(k, 1, k->ref_pos, k->ref_vel, k->position_law); /* outside force_joints */
         }
         zero_row(k, k->tau_ref, 0);
         break;
     case M_UNILATERAL:
-        law_pd(k, 1, k->pos, k->vel);
+        law_pd(k, 1, k->pos, k->vel, NULL);
         zero_row(k, k->tau_ref, 0);
         break;
     case M_HOLD:
-        law_pd(k, 0, k->hold_pos, NULL);
-        law_pd(k, 1, k->hold_pos + n, NULL);
+        law_pd(k, 0, k->hold_pos, NULL, NULL);
+        law_pd(k, 1, k->hold_pos + n, NULL, NULL);
         break;
     case M_ESTOP:
         for (int x = 0; x < 2 * n; x++) k->tau_ref[x] = k->vel[x] * -k->estop_damping;
