@@ -154,6 +154,40 @@ def test_compiled_tick_matches_numpy_with_model_compensation():
     assert worst <= TOL
 
 
+def _tick_allocations(c, x: list[np.ndarray], ticks: int = 100) -> tuple[np.ndarray, int]:  # noqa: ANN001
+    """Per tick, the peak bytes allocated during c.step(*x); and the bytes still held after all the ticks."""
+    lp, lc, fp, fc = x
+    step = c.step
+    peaks = np.zeros(ticks)  # preallocated, so the measuring itself keeps nothing
+    tracemalloc.start()
+    start, _ = tracemalloc.get_traced_memory()
+    for k in range(ticks):
+        tracemalloc.reset_peak()
+        before, _ = tracemalloc.get_traced_memory()
+        step(lp, lc, fp, fc, 1.1e-3)
+        peaks[k] = tracemalloc.get_traced_memory()[1] - before
+    end, _ = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return peaks, end - start
+
+
+def test_numpy_tick_allocates_no_array(omx_cfg):
+    """The numpy reference tick boxes a few Python floats (about 50 B each, freed at once) but builds no
+    array: a temporary [2, 5] float64 array alone is about 190 B, and np.matmul(out=) made ~460 B of them
+    per tick in the keep-out planes' check until it became np.dot."""
+    rng = np.random.default_rng(0)
+    x = [rng.normal(0, 0.1, 5) for _ in range(4)]
+    for mode in ("teleop", "hold", "autonomous", "unilateral", "replay", "estop", "idle"):
+        c = PairController(omx_cfg, backend="numpy")
+        c.set_force_joints(("gripper",))  # the position-law mask's path too
+        c.set_mode(mode)
+        for _ in range(60):
+            c.step(*x, dt=1.1e-3)
+        peaks, kept = _tick_allocations(c, x)
+        assert np.median(peaks) <= 256, f"{mode}: a numpy tick allocated {np.median(peaks):.0f} B (median)"
+        assert kept < 256, f"{mode}: {kept} B kept over 100 ticks"
+
+
 def test_compiled_step_allocates_nothing_and_accepts_what_numpy_accepts(omx_cfg):
     c, ref = _pair(omx_cfg)
     rng = np.random.default_rng(0)
@@ -162,21 +196,10 @@ def test_compiled_step_allocates_nothing_and_accepts_what_numpy_accepts(omx_cfg)
         c.set_mode(mode)
         for _ in range(60):
             c.step(*x, dt=1.1e-3)
-        lp, lc, fp, fc = x
-        step = c.step
-        peaks = np.zeros(100)  # preallocated, so the measuring itself keeps nothing
-        tracemalloc.start()
-        start, _ = tracemalloc.get_traced_memory()
-        for k in range(100):
-            tracemalloc.reset_peak()
-            before, _ = tracemalloc.get_traced_memory()
-            step(lp, lc, fp, fc, 1.1e-3)
-            peaks[k] = tracemalloc.get_traced_memory()[1] - before
-        end, _ = tracemalloc.get_traced_memory()
-        tracemalloc.stop()
+        peaks, kept = _tick_allocations(c, x)
         # nothing at all: the numpy tick boxes a float scalar or two; the C tick touches no Python object
         assert peaks.max() == 0, f"{mode}: a C tick allocated up to {peaks.max():.0f} B"
-        assert end - start < 256, f"{mode}: {end - start} B kept over 100 ticks"
+        assert kept < 256, f"{mode}: {kept} B kept over 100 ticks"
     # lists, float32 and a broadcast scalar take the coercing path and give what numpy's copyto gives
     c, ref = _pair(omx_cfg)
     c.set_mode("teleop")

@@ -211,9 +211,9 @@ class JointLimiter:
             # v^2 > 2*a_b*d, so the full path never misses a plane it must act on (where the looser test
             # takes it for nothing, that path adds exact zeros)
             pd, pv, pt, ppen = self.plane_dist, self.plane_speed, self._pt, self._ppen
-            np.matmul(pos, self._normals_t, out=pt)
+            np.dot(pos, self._normals_t, out=pt)
             np.subtract(self.plane_off, pt, out=pd)
-            np.matmul(vel, self._normals_t, out=pv)
+            np.dot(vel, self._normals_t, out=pv)
             np.multiply(pv, pv, out=pt)
             np.multiply(self.plane_two_a, pd, out=ppen)
             pt -= ppen
@@ -378,9 +378,9 @@ class JointLimiter:
         up *= over
         np.maximum(s, 0.0, out=dn)
         dn *= over
-        np.matmul(up, self.coupling, out=fup)
+        np.dot(up, self.coupling, out=fup)
         np.minimum(fup, 1.0, out=fup)
-        np.matmul(dn, self.coupling, out=fdn)
+        np.dot(dn, self.coupling, out=fdn)
         np.minimum(fdn, 1.0, out=fdn)
         np.maximum(desired, 0.0, out=t)
         t *= fup

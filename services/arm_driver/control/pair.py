@@ -62,7 +62,8 @@ class ArmEstimate:
 
 
 class PairController:
-    """4-channel bilateral controller and its modes for one leader/follower pair; no allocation per tick.
+    """4-channel bilateral controller and its modes for one leader/follower pair; no array is allocated per
+    tick (the compiled tick allocates nothing at all; this numpy one boxes a few Python floats).
 
     This numpy code is the reference. `PairController(cfg)` returns the compiled tick (fast.py,
     CompiledPairController, a subclass with the same API and buffers) when its extension is built; backend=
