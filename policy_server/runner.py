@@ -67,9 +67,10 @@ class PolicyRunner:
         self.policy, self.meta = load_policy(Path(checkpoint), device="cpu")
         self.cfg: BiActConfig = self.policy.cfg
         self.model_id = model_id(self.meta)
-        self.engine = InferenceEngine(self.policy, device, mode)
-        self.fields = list(self.cfg.out_fields)
         self.recurrent = bool(getattr(self.policy, "recurrent", False))
+        # a recurrent checkpoint is served step by step (_step): its chunk graph would be exported for nothing
+        self.engine = InferenceEngine(self.policy, device, "eager" if self.recurrent else mode)
+        self.fields = list(self.cfg.out_fields)
         self._hidden: dict[str, tuple[Any, Any]] = {}  # stream -> (h, c), recurrent checkpoints only
         self._step_engine = self._prepare_step(mode) if self.recurrent else None
         self.joints = {a: self.cfg.joints_of(a) for a in self.cfg.arms}
@@ -93,10 +94,25 @@ class PolicyRunner:
             self.cfg.cameras,
             w,
             h,
-            self.engine.describe(),
+            self.describe(),
             time.perf_counter() - t,
             self.warm_ms,
         )
+
+    @property
+    def engine_mode(self) -> str:
+        """Which engine serves the forward: the chunk engine's mode, or a recurrent checkpoint's step's."""
+        if not self.recurrent:
+            return self.engine.mode
+        return "onnxruntime-step" if self._step_engine is not None else "eager-step"
+
+    def describe(self) -> str:
+        """What runs, for logs and status (InferenceEngine.describe, or the recurrent step's engine)."""
+        if not self.recurrent or self._step_engine is None:
+            return self.engine.describe()
+        e = self._step_engine
+        return (f"recurrent step on onnxruntime {e.version} fp32 on cpu, {e.threads} thread(s), export "
+                f"checked over carried steps (max error {e.check_error:.1e} of scale)")
 
     def check(self, obs: Observation) -> str | None:
         """The reason obs would be rejected, or None."""

@@ -276,7 +276,7 @@ class PolicyServer:
                 "threshold": rs.schedule.threshold, "replan_s": rs.schedule.replan_s,
                 "lockstep": float(rs.lockstep), "chunk_size": float(self.cfg.chunk_size),
             }
-            stats[f"engine:{self.runner.engine.mode}"] = 1.0  # which inference engine runs (inference.py)
+            stats[f"engine:{self.runner.engine_mode}"] = 1.0  # which inference engine runs (inference.py)
             stats.update({f"setting:{k}": v for k, v in self.settings.items()})
             if rs.infer_ms:
                 stats["infer_ms_last"] = float(rs.infer_ms[-1])
@@ -319,7 +319,7 @@ class PolicyServer:
             self.cfg.variant,
             list(self.rigs),
             self.runner.model_id,
-            self.runner.engine.describe(),
+            self.runner.describe(),
         )
 
     def _decode_loop(self) -> None:

@@ -203,6 +203,9 @@ def test_exported_step_serves_what_the_eager_step_serves(lstm_ckpt, episodes):
         pytest.skip("onnxruntime is not installed here")
     fast, eager = PolicyRunner(lstm_ckpt), PolicyRunner(lstm_ckpt, mode="eager")
     assert fast._step_engine is not None and eager._step_engine is None
+    # what runs is what is reported, and the unused chunk graph is not exported beside the step
+    assert (fast.engine_mode, eager.engine_mode) == ("onnxruntime-step", "eager-step")
+    assert fast.engine.mode == "eager" and "recurrent step on onnxruntime" in fast.describe()
     ep_a, ep_b = episodes[0], episodes[1]
     worst = 0.0
     for t in range(30):

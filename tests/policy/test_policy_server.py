@@ -171,7 +171,7 @@ def test_server_answers_observation_and_rejects_mismatch(server, tiny_ckpt, epis
     assert any("extra" in fault and "joints" in fault for fault in st.faults), st.faults
     assert st.counters["inferences"] >= 1 and st.state in ("ready", "serving")
     # the status names the inference engine that runs (the fastest installed one on this CPU)
-    assert [k for k in st.stats if k.startswith("engine:")] == [f"engine:{runner.engine.mode}"], st.stats
+    assert [k for k in st.stats if k.startswith("engine:")] == [f"engine:{runner.engine_mode}"], st.stats
     # ... and how it is set up to serve: the threads, the wake-up latency hold and the priority it runs at
     for setting in ("torch_threads", "decoder_threads", "wake_latency_us", "nice"):
         assert f"setting:{setting}" in st.stats, st.stats
