@@ -207,8 +207,12 @@ def test_viz_serves_a_running_sim_rig(tmp_path, free_port):
 
     assert json.loads(layout.read_text()) == build("omx", {"main": OMX_JOINTS}, ["overhead"])
     # While the viewer pulled, the rig's stream reached a direct subscriber whole: no tick missing.
-    first = [b.first_tick for b in blocks]
-    assert len(first) > 100 and np.all(np.diff(first) == 10), "state blocks missing while viz ran"
+    first = np.array([b.first_tick for b in blocks])
+    gaps = np.flatnonzero(np.diff(first) != 10)
+    where = [f"after block {i} of {len(first)} (tick {first[i]} -> {first[i + 1]}, "
+             f"t {blocks[i].t_ns / 1e9:.3f} -> {blocks[i + 1].t_ns / 1e9:.3f} s)" for i in gaps[:5]]
+    assert len(first) > 100 and not len(gaps), (f"state blocks missing while viz ran: {len(gaps)} gap(s), "
+                                                f"{'; '.join(where)}; {direct.counters}\n{output()}")
 
 
 def _block(rig: str, arm: str, first_tick: int) -> JointStateBlock:
