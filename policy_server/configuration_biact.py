@@ -83,6 +83,11 @@ class BiActConfig:
     # this many frames older than the one matched to its time, uniformly and independently per camera. A
     # served observation can pair the newest state with an older frame of one camera (0 = off, as ACT)
     frame_lag_max: int = 0
+    # augmentation (training split only): each camera's image of a sample is translated by up to this many
+    # pixels in each axis (uniform integers, independently per camera; the border pixels repeat into the
+    # gap), the random shift of DrQ and robomimic's crop randomization. 0 = off, as ACT. Chunk variants only:
+    # a recurrent model's windows would need one shift held over a whole window
+    image_shift_px: int = 0
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(v) for v in self.image_size)  # JSON gives lists back
@@ -130,6 +135,13 @@ class BiActConfig:
             raise ValueError("warmup_steps must be >= 0 and lr_min_ratio in [0, 1]")
         if self.frame_lag_max < 0:
             raise ValueError(f"frame_lag_max={self.frame_lag_max}: must be >= 0")
+        short_side = min(self.image_size)
+        if not 0 <= self.image_shift_px <= short_side // 4:
+            raise ValueError(f"image_shift_px={self.image_shift_px}: must be in [0, {short_side // 4}] "
+                             f"(a quarter of the image's shorter side, {short_side} px)")
+        if self.image_shift_px and get_variant(self.variant).recurrent:
+            raise ValueError(f"image_shift_px={self.image_shift_px}: the recurrent variant {self.variant!r} "
+                             "takes no image shift (0)")
         if len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"cameras={self.cameras!r}: duplicate names")
         for j in self.joints:

@@ -82,12 +82,14 @@ class ChunkDataset:
 
     def __init__(self, episodes: Sequence[EpisodeLike], cfg: BiActConfig, *, augment: bool = False,
                  seed: int = 0) -> None:
-        """augment (the training split): cfg.frame_lag_max frame lag per camera, drawn per sample from a
-        generator seeded with `seed` (so a run is reproducible); validation samples are never augmented."""
+        """augment (the training split): cfg.frame_lag_max frame lag and cfg.image_shift_px shift per camera,
+        drawn per sample from a generator seeded with `seed` (so a run is reproducible); validation samples
+        are never augmented."""
         check_episodes(episodes, cfg.cameras)
         self.cfg = cfg
         self.k = cfg.chunk_size
         self.frame_lag_max = int(cfg.frame_lag_max) if augment else 0
+        self.shift_px = int(cfg.image_shift_px) if augment else 0
         self._rng = np.random.default_rng(seed)
         self.states = [rows_to_vector(ep.follower, cfg.in_fields).astype(np.float32) for ep in episodes]
         self.actions = [rows_to_vector(ep.leader, cfg.out_fields).astype(np.float32) for ep in episodes]
@@ -121,7 +123,7 @@ class ChunkDataset:
         pad[self.k - n_pad :] = True
         h, w = self.cfg.image_size
         imgs = (
-            np.stack([self.frames[e][c][self._frame(e, c, t)] for c in self.cfg.cameras])
+            np.stack([self._shifted(self.frames[e][c][self._frame(e, c, t)]) for c in self.cfg.cameras])
             if self.cfg.cameras
             else np.zeros((0, h, w, 3), dtype=np.uint8)
         )
@@ -134,6 +136,18 @@ class ChunkDataset:
         if self.frame_lag_max > 0:
             i = max(0, i - int(self._rng.integers(0, self.frame_lag_max + 1)))
         return i
+
+    def _shifted(self, img: np.ndarray) -> np.ndarray:
+        """img [H, W, 3] translated by (dy, dx), each uniform in [-shift_px, shift_px], with the edge pixels
+        repeated into the uncovered border; img itself (not a copy) without augmentation."""
+        s = self.shift_px
+        if s <= 0:
+            return img
+        dy, dx = (int(v) for v in self._rng.integers(-s, s + 1, size=2))
+        h, w = img.shape[:2]
+        rows = np.clip(np.arange(h) - dy, 0, h - 1)
+        cols = np.clip(np.arange(w) - dx, 0, w - 1)
+        return img[rows[:, None], cols[None, :]]
 
     def batch(self, indices: Sequence[int]) -> dict[str, Any]:
         """Stacked numpy arrays for these sample indices (to_torch moves them)."""

@@ -259,6 +259,46 @@ def test_frame_lag_augmentation_shows_older_frames_on_the_training_split_only():
         BiActConfig.tiny(frame_lag_max=-1)
 
 
+def test_image_shift_translates_each_camera_on_the_training_split_only():
+    """augment=True with image_shift_px s: each camera's image is the original translated by (dy, dx), each
+    in [-s, s], drawn independently per camera and reproducibly per seed, the edge pixels repeated into the
+    border; validation samples are the originals. Out-of-range and recurrent settings are refused."""
+    from policy_server.samples import ChunkDataset
+
+    s = 3
+    eps = make_episodes(1, steps=30, image_size=IMAGE)
+    h, w = IMAGE
+    ys, xs = np.mgrid[0:h, 0:w]
+    pattern = np.stack([ys, xs, np.zeros_like(ys)], axis=-1).astype(np.uint8)  # a pixel says where it was
+    for cam in eps[0].images:
+        eps[0].images[cam] = np.repeat(pattern[None], 30, axis=0)
+    cfg = BiActConfig.tiny(image_size=IMAGE, chunk_size=4, image_shift_px=s).with_robot(
+        arms=eps[0].arms, joints=eps[0].joints, cameras=sorted(eps[0].images)
+    )
+    val = ChunkDataset(eps, cfg)
+    assert all((val.sample(t)["images"] == pattern).all() for t in range(5))
+    train_ds = ChunkDataset(eps, cfg, augment=True, seed=1)
+    shifts = []
+    for t in range(len(train_ds)):
+        imgs = train_ds.sample(t)["images"]
+        per_cam = []
+        for img in imgs:
+            dy, dx = int(ys[s, s]) - int(img[s, s, 0]), int(xs[s, s]) - int(img[s, s, 1])
+            want = pattern[np.clip(ys - dy, 0, h - 1), np.clip(xs - dx, 0, w - 1)]
+            assert (img == want).all(), (dy, dx)
+            per_cam.append((dy, dx))
+        shifts.append(per_cam)
+    d = np.array(shifts)  # [sample, camera, (dy, dx)]
+    assert d.min() == -s and d.max() == s and set(np.unique(d)) == set(range(-s, s + 1))
+    assert (d[:, 0] != d[:, 1]).any(axis=-1).mean() > 0.5  # the cameras shift independently
+    one, two = ChunkDataset(eps, cfg, augment=True, seed=1), ChunkDataset(eps, cfg, augment=True, seed=1)
+    assert all((one.sample(t)["images"] == two.sample(t)["images"]).all() for t in range(10))
+    with pytest.raises(ValueError, match="image_shift_px"):
+        BiActConfig.tiny(image_size=IMAGE, image_shift_px=min(IMAGE) // 4 + 1)
+    with pytest.raises(ValueError, match="image_shift_px.*recurrent"):
+        BiActConfig.tiny(variant="lstm", image_size=IMAGE, image_shift_px=2)
+
+
 def test_backbone_stride_16_doubles_the_token_grid_with_the_same_parameters(tmp_path, episodes):
     """backbone_stride 16 runs ResNet18's last stage at stride 1: the same parameters (ImageNet weights still
     copy in), a token grid twice as fine each way, and a checkpoint that loads back with it; an unknown
