@@ -56,6 +56,7 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec(("bench", "e2e"), "benchmarks.bench_e2e", "observation published -> chunk at the arm, minus model time"),
     CommandSpec(("bench", "stiffness"), "benchmarks.bench_stiffness", "the nine objects' stiffness at the OMX fingers vs the paper's hardness classes"),
     CommandSpec(("bench", "rfob"), "benchmarks.bench_rfob", "gripper RFOB vs true contact torque, ideal and realistic XM430 sensing"),
+    CommandSpec(("bench", "render"), "benchmarks.bench_render", "camera image cost with the offscreen buffer at the model's size vs the image's"),
 )
 
 GROUP_HELP = {

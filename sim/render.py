@@ -47,14 +47,20 @@ def camera_names(model: mujoco.MjModel) -> list[str]:
     ]
 
 
-def make_fast(model: mujoco.MjModel, width: int, height: int) -> None:
-    """Turn off shadows and MSAA and make the offscreen buffer big enough for width x height.
+def make_fast(model: mujoco.MjModel, width: int, height: int, *, exact: bool = True) -> None:
+    """Turn off shadows and MSAA and size the offscreen buffer to exactly width x height (exact=False: at
+    least that, keeping a larger one the model asks for).
 
-    This edits visual settings only, never physics, so the model stays identical for simulation purposes."""
+    Why exact: on a software rasterizer a frame costs with the whole buffer, not only the viewport drawn and
+    read; at the evaluation's 128x224 a buffer of that size makes an image about a quarter cheaper than the
+    model's 640x360, with the same pixels (`biact bench render`). Each renderer's GL context reads the size
+    once, when it is made, so renderers of other sizes on the same model keep theirs. This edits visual
+    settings only, never physics, so the model stays identical for simulation purposes."""
     model.vis.quality.shadowsize = 0
     model.vis.quality.offsamples = 0
-    model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), int(width))
-    model.vis.global_.offheight = max(int(model.vis.global_.offheight), int(height))
+    gl = model.vis.global_
+    gl.offwidth = int(width) if exact else max(int(gl.offwidth), int(width))
+    gl.offheight = int(height) if exact else max(int(gl.offheight), int(height))
 
 
 class SceneRenderer:
@@ -64,8 +70,10 @@ class SceneRenderer:
     picture needs body and camera poses, nothing else, and this keeps the render path cheap.
     """
 
-    def __init__(self, model: mujoco.MjModel, width: int = 640, height: int = 360) -> None:
-        make_fast(model, width, height)
+    def __init__(self, model: mujoco.MjModel, width: int = 640, height: int = 360, *,
+                 exact_buffer: bool = True) -> None:
+        """exact_buffer=False keeps an offscreen buffer larger than the image (make_fast; for comparison)."""
+        make_fast(model, width, height, exact=exact_buffer)
         self.model = model
         self.width, self.height = int(width), int(height)
         self.data = mujoco.MjData(model)

@@ -130,3 +130,30 @@ def test_sim_camera_renders_world_states_and_refuses_other_models(zenoh_pair, wa
         assert wait_for(lambda: any(m.t_ns == 99_000_000 for m, _ in sub.drain()), timeout=10), cam.counters
     finally:
         cam.stop()
+
+
+def test_an_image_sized_offscreen_buffer_renders_the_same_pixels():
+    """make_fast sizes the offscreen buffer to the image (cheaper on a software rasterizer); the pixels are
+    those of a renderer with the model's larger buffer, for every camera, and a second renderer of another
+    size on the same model keeps its own buffer."""
+    from sim.render import SceneRenderer
+
+    world = _task_world("foam_ball")
+    model = world.model
+    q = world.qpos.copy()
+    q[:5] += np.array([0.3, -0.2, 0.25, 0.1, 0.5])
+    big = SceneRenderer(model, width=224, height=128, exact_buffer=False)
+    assert (model.vis.global_.offwidth, model.vis.global_.offheight) == (640, 360)
+    small = SceneRenderer(model, width=224, height=128)
+    assert (model.vis.global_.offwidth, model.vis.global_.offheight) == (224, 128)
+    video = SceneRenderer(model, width=320, height=180)  # made after the small one, sized for itself
+    try:
+        for r in (big, small, video):
+            r.set_state(q)
+        for cam in small.cameras:
+            a, b = big.render(cam), small.render(cam)
+            assert a.std() > 1.0 and np.array_equal(a, b), cam
+        assert video.render(small.cameras[0]).shape == (180, 320, 3)
+    finally:
+        for r in (big, small, video):
+            r.close()
