@@ -5,6 +5,7 @@
     biact experiment unimanual --preset paper --out runs/paper     # a GPU machine (README)
     biact experiment unimanual --preset fast --objects-file my_objects.toml
     biact experiment unimanual --preset fast --train-seeds 1       # seed 0 of every variant first, then 3
+    biact experiment unimanual --preset fast --out runs/shift4 --set biact.image_shift_px=4   # an ablation
 
 Stages (see biact.experiments.unimanual): record -> train -> select -> test -> report. Each picks up where a
 stopped run left off (the first missing demonstration, checkpoint or trial), so the same command line run
@@ -22,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from biact.experiments.runlog import RunLog, Timings, read_json
+from biact.experiments.unimanual import settings as setting
 from common.errors import BiactError, ConfigError
 
 STAGES = ("record", "train", "select", "test", "report")
@@ -48,6 +50,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the seeds it pooled")
     p.add_argument("--workers", type=int, default=None,
                    help="processes for training and for trials (default: the preset's; fast: 2)")
+    p.add_argument("--set", action="append", default=[], metavar="VARIANT.FIELD=VALUE", dest="settings",
+                   help="one variant's setting over the preset's, for an ablation run end to end: a "
+                        "BiActConfig field (e.g. biact.image_shift_px=4) or steps (biact.steps=8000); "
+                        "repeatable; kept in DIR/settings.json, and a resumed run must give the same")
 
 
 class _Log(RunLog):
@@ -78,6 +84,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--variants", "variants", f"unknown {bad}", ", ".join(VARIANTS))
     variants = tuple(v for v in VARIANTS if v in variants)  # the paper's order
     out: Path = args.out or Path("runs") / f"unimanual-{preset.name}"
+    settings = setting.parse(getattr(args, "settings", None) or [], VARIANTS)
+    preset = setting.apply(preset, settings)
+    setting.remember(out, settings)
     workers = args.workers or preset.workers
     if workers < 1:
         raise ConfigError("--workers", "workers", f"got {workers}", ">= 1")
@@ -87,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     objects = _objects(preset, file_objects)
     say(f"biact experiment unimanual --preset {preset.name}: {out}/ ({', '.join(stages)}; variants "
         f"{', '.join(variants)}; training seeds 0-{preset.train_seeds - 1}; {len(objects)} objects; "
-        f"{workers} worker(s))")
+        f"{workers} worker(s){'; --set ' + setting.describe(settings) if settings else ''})")
     timings = _Timings(out / "timings.json")
     for stage in stages:
         t = time.monotonic()
@@ -106,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         elif stage == "test":
             test(out, preset, variants, objects, workers, say, args.objects_file)
         elif stage == "report":
-            report(out, preset, variants, objects, say, timings)
+            report(out, preset, variants, objects, say, timings, settings)
         timings.add(stage, time.monotonic() - t)
         say(f"   {stage}: {(time.monotonic() - t) / 60:.1f} min this run, "
             f"{timings.get(stage) / 60:.1f} min over all runs")
@@ -209,7 +218,7 @@ def test(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str], 
 
 
 def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str], say: Any,
-           timings: Any) -> dict[str, Any]:
+           timings: Any, settings: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     from biact.experiments.unimanual import report as rep
     from biact.experiments.unimanual import torque
     from biact.experiments.unimanual.presets import DEMO_OBJECTS
@@ -237,9 +246,10 @@ def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str]
               "measured_y_m": [min(p[1] for p in xy), max(p[1] for p in xy)] if xy else None,
               "measured_yaw_rad": [min(yaw), max(yaw)] if yaw else None}
     sel = _read_json(out / "selection.json")
-    header = (f"# Unimanual pick-and-place, `--preset {preset.name}` ({len(trials)} of {expected} test "
-              f"trials)\n\nSuccess in % with 95 % Wilson intervals, {preset.train_seeds} training seeds x "
-              f"{preset.trials} "
+    set_text = f" `--set {setting.describe(settings)}`" if settings else ""
+    header = (f"# Unimanual pick-and-place, `--preset {preset.name}`{set_text} ({len(trials)} of {expected} "
+              f"test trials)\n\nSuccess in % with 95 % Wilson intervals, {preset.train_seeds} training "
+              f"seeds x {preset.trials} "
               f"trials per cell (test seeds {preset.test_seed0}+, fresh start states: object within "
               f"+-{' / '.join(f'{j * 1e3:.0f}' for j in jitters)} mm of the pick centre per axis, any "
               "yaw). 'paper' is the paper's Pick/Move/Place/Total for the same cell. Forces: median over "
@@ -252,7 +262,8 @@ def report(out: Path, preset: Any, variants: tuple[str, ...], objects: list[str]
              "paper as diamonds")
     hard = torque.plot_hardness(trials, order, out / "torque_hardness.png")
     cons = torque.plot_consistency(trials, out / "torque_consistency.png")
-    write_json(out / "results.json", {"preset": preset.name, "variants": list(variants), "objects": order,
+    write_json(out / "results.json", {"preset": preset.name, "settings": settings or {},
+                                      "variants": list(variants), "objects": order,
                                       "trials": len(trials), "expected_trials": expected,
                                       "start_state": spread, "selection": sel, "summary": summary,
                                       "torque": {"hardness": hard, "consistency": cons},
