@@ -19,6 +19,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from biact.experiments.unimanual.protocol import write_json
 from common.errors import BiactError, ConfigError
 
 SETTINGS_FILE = "settings.json"
@@ -92,5 +93,4 @@ def remember(out: Path, settings: dict[str, dict[str, Any]]) -> None:
         raise BiactError(f"{path}: this run was made with --set {describe(old) or '(none)'}, not "
                          f"{describe(settings) or '(none)'}: give the same settings or another --out")
     if not path.is_file():
-        out.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(settings, indent=1, sort_keys=True) + "\n")
+        write_json(path, settings)  # atomic: a crash here cannot leave a half file that refuses every resume
