@@ -88,6 +88,10 @@ class BiActConfig:
     # gap), the random shift of DrQ and robomimic's crop randomization. 0 = off, as ACT. Chunk variants only:
     # a recurrent model's windows would need one shift held over a whole window
     image_shift_px: int = 0
+    # weight of the angle rows in the L1 term, the velocity and torque rows keeping 1 (chunk variants). With 1
+    # (ACT's plain mean) a model that predicts (θ, θ̇, τ) gives its angles a third of the weight against the
+    # KL term that a position-only model gives them: 3 restores the position-only balance for the angles
+    loss_weight_pos: float = 1.0
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(v) for v in self.image_size)  # JSON gives lists back
@@ -142,6 +146,11 @@ class BiActConfig:
         if self.image_shift_px and get_variant(self.variant).recurrent:
             raise ValueError(f"image_shift_px={self.image_shift_px}: the recurrent variant {self.variant!r} "
                              "takes no image shift (0)")
+        if not 0.0 < self.loss_weight_pos <= 100.0:
+            raise ValueError(f"loss_weight_pos={self.loss_weight_pos}: must be in (0, 100]")
+        if self.loss_weight_pos != 1.0 and get_variant(self.variant).recurrent:
+            raise ValueError(f"loss_weight_pos={self.loss_weight_pos}: the recurrent variant "
+                             f"{self.variant!r} weighs its rows equally (1)")
         if len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"cameras={self.cameras!r}: duplicate names")
         for j in self.joints:

@@ -109,6 +109,13 @@ class BiActPolicy(nn.Module):
         self.state_norm = Normalizer(cfg.state_dim)
         self.action_norm = Normalizer(cfg.action_dim)
         self.net = BiActNet(cfg)
+        # per action dimension: cfg.loss_weight_pos on the angle rows, 1 on the others (fields are laid out
+        # field-major, joints within). A buffer, not a parameter, and not saved: the config carries it
+        w = torch.ones(cfg.action_dim)
+        if "pos" in cfg.out_fields:
+            i = cfg.out_fields.index("pos") * len(cfg.joints)
+            w[i : i + len(cfg.joints)] = float(cfg.loss_weight_pos)
+        self.register_buffer("_row_weights", w, persistent=False)
         self.backbone_init = "loaded from checkpoint"
         if load_pretrained:
             self.backbone_init = (
@@ -138,7 +145,7 @@ class BiActPolicy(nn.Module):
         valid = (~pad).unsqueeze(-1).to(pred.dtype)
         err = (pred.float() - target).abs() * valid  # [B, k, Da]
         n_valid = _valid_count(batch, valid)
-        l1 = err.sum() / (n_valid * pred.shape[-1])
+        l1 = (err * self._row_weights).sum() / (n_valid * pred.shape[-1])
         mu, logvar = mu.float(), logvar.float()  # KL in fp32 even under bf16 autocast
         kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(-1).mean()
         loss = l1 + self.cfg.kl_weight * kl

@@ -299,6 +299,38 @@ def test_image_shift_translates_each_camera_on_the_training_split_only():
         BiActConfig.tiny(variant="lstm", image_size=IMAGE, image_shift_px=2)
 
 
+def test_loss_weight_pos_weighs_the_angle_rows_of_the_l1_term_only():
+    """loss_weight_pos w: the L1 term is (w * L1_pos + L1_vel + L1_tau) / 3 for the force model (1: the plain
+    mean), the per-field parts and the KL unchanged, on the same weights, batch and latent noise; a
+    position-only model's L1 is scaled by w. Impossible and recurrent settings are refused."""
+    from policy_server.modeling_biact import BiActPolicy
+    from policy_server.samples import ChunkDataset, to_torch
+
+    eps = make_episodes(1, steps=20, image_size=IMAGE)
+    for variant, n_fields in (("biact", 3), ("biact-noforce", 1)):
+        base = BiActConfig.tiny(variant=variant, image_size=IMAGE, chunk_size=4).with_robot(
+            arms=eps[0].arms, joints=eps[0].joints, cameras=sorted(eps[0].images))
+        torch.manual_seed(0)
+        plain = BiActPolicy(base, load_pretrained=False).eval()
+        heavy = BiActPolicy(dataclasses.replace(base, loss_weight_pos=3.0), load_pretrained=False).eval()
+        heavy.load_state_dict(plain.state_dict())
+        batch = to_torch(ChunkDataset(eps, base).batch([0, 4, 8]), "cpu")
+        batch["latent_noise"] = torch.randn(3, base.latent_dim)
+        with torch.no_grad():
+            _, p1 = plain(batch)
+            _, p3 = heavy(batch)
+        others = sum(p1[f"l1_{f}"] for f in base.out_fields if f != "pos")
+        assert p1["l1"] == pytest.approx(sum(p1[f"l1_{f}"] for f in base.out_fields) / n_fields, rel=1e-5)
+        assert p3["l1"] == pytest.approx((3.0 * p1["l1_pos"] + others) / n_fields, rel=1e-5)
+        assert p3["l1"] > p1["l1"] and p3["kl"] == pytest.approx(p1["kl"], rel=1e-6)
+        assert all(p3[f"l1_{f}"] == pytest.approx(p1[f"l1_{f}"], rel=1e-6) for f in base.out_fields)
+    for bad in (0.0, -1.0, 101.0):
+        with pytest.raises(ValueError, match="loss_weight_pos"):
+            BiActConfig.tiny(image_size=IMAGE, loss_weight_pos=bad)
+    with pytest.raises(ValueError, match="loss_weight_pos.*recurrent"):
+        BiActConfig.tiny(variant="lstm", image_size=IMAGE, loss_weight_pos=3.0)
+
+
 def test_backbone_stride_16_doubles_the_token_grid_with_the_same_parameters(tmp_path, episodes):
     """backbone_stride 16 runs ResNet18's last stage at stride 1: the same parameters (ImageNet weights still
     copy in), a token grid twice as fine each way, and a checkpoint that loads back with it; an unknown
