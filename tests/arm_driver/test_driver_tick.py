@@ -6,6 +6,7 @@ period it also advanced the world by."""
 
 from __future__ import annotations
 
+import threading
 import tracemalloc
 
 import numpy as np
@@ -72,8 +73,16 @@ def test_the_driver_tick_allocates_nothing(rig, mode: str) -> None:  # noqa: ANN
     finally:
         tracemalloc.stop()
     # What remains per tick is Python boxing a few ints and floats (~30 B each, freed at once). A temporary
-    # [3, 5] array would add ~230 B on top of that.
-    assert peaks.max() < 450, f"{mode}: a tick allocated up to {peaks.max():.0f} B"
+    # [3, 5] array made and dropped in every tick lifts the median to ~450 B (tried). The median and a
+    # count, not the largest tick: tracemalloc counts every thread of the process, and in CI one tick of 300
+    # once showed 2076 B among 264-296 (not reproduced alone: most likely another thread of the xdist worker,
+    # left by an earlier test file, allocating in that window; the message lists the threads). An allocation
+    # the tick makes on every tick, or on every few, still fails this.
+    over = int((peaks >= 450).sum())
+    threads = sorted(t.name for t in threading.enumerate())
+    assert np.median(peaks) < 400 and over <= 3, (
+        f"{mode}: median tick allocated {np.median(peaks):.0f} B, {over} of 300 ticks >= 450 B (largest "
+        f"{peaks.max():.0f} B); threads in the process: {threads}")
     assert kept < 1024, f"{mode}: {kept} B kept over 300 ticks"
 
 
