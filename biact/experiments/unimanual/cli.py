@@ -1,6 +1,6 @@
 """`biact experiment unimanual --preset fast|paper [--objects-file FILE]`: the paper's unimanual experiment.
 
-    biact experiment unimanual --preset fast                       # this machine, ~2 h, resumable
+    biact experiment unimanual --preset fast                       # this machine, ~80 min, resumable
     biact experiment unimanual --preset fast --stages record,train # just the first two stages
     biact experiment unimanual --preset paper --out runs/paper     # a GPU machine (README)
     biact experiment unimanual --preset fast --objects-file my_objects.toml
@@ -33,8 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from biact.experiments.unimanual.presets import PRESETS, VARIANTS
 
     p.add_argument("--preset", default="fast", choices=list(PRESETS),
-                   help="fast: this CPU machine (~2 h); paper: the paper's model size on a GPU machine; "
-                        "smoke: the CI pipeline check (default fast)")
+                   help="fast: this CPU machine (~80 min on 2 vCPUs); paper: the paper's model size on a "
+                        "GPU machine; smoke: the CI pipeline check (default fast)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="experiment folder (default runs/unimanual-<preset>); run again to resume")
     p.add_argument("--objects-file", type=Path, default=None, metavar="TOML",

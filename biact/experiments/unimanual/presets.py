@@ -4,13 +4,13 @@ Everything here is decided a priori (the paper's protocol, ACT's defaults, this 
 candidate list that the selection stage chooses from on VALIDATION seeds only (protocol.py). Nothing is
 tuned on the test seeds, the untrained objects, or the table.
 
-- `fast`: this 2-core CPU machine, in about two hours (resumable): the tiny model preset at 64x112 with
-  cameras rendered at 128x224 (an exact 2x, which the JPEG decoder's DCT scaling does for free), 50 Hz
+- `fast`: this 2-core CPU machine, in under an hour and a half (resumable): the tiny model preset at
+  64x112 with cameras rendered at 128x224 (an exact 2x, which the JPEG decoder's DCT scaling does for free), 50 Hz
   cameras, 4000 steps for each ACT variant and 600 windows (8 streams x 50 steps) for the LSTM (a window
   puts ~400 distinct frames through the backbone, an ACT step 32: the LSTM's run is still the longer one).
   4000, not the 2000 it had: at 2000 both ACT variants' validation loss (held-out demonstration files) was
-  still falling when the cosine schedule ended (docs/choices.md); the run takes longer than two hours here, in
-  parts (--train-seeds).
+  still falling when the cosine schedule ended (docs/choices.md). A fresh, uninterrupted run took 77 min on
+  the 2-vCPU AMD EPYC VM (README); it may also be run in parts (--train-seeds).
 - `paper`: a GPU machine: the paper preset (ACT's defaults: d_model 512, ResNet18, k = 100) at the paper's
   360x640 (50 Hz cameras: the decoded frames of 50 demonstrations at full size fill ~27 GB), ACT's learning
   rate and a longer schedule, one training run at a time.
