@@ -5,8 +5,8 @@ candidate list that the selection stage chooses from on VALIDATION seeds only (p
 tuned on the test seeds, the untrained objects, or the table.
 
 - `fast`: this 2-core CPU machine, in under an hour and a half (resumable): the tiny model preset at
-  64x112 with cameras rendered at 128x224 (an exact 2x, which the JPEG decoder's DCT scaling does for free), 50 Hz
-  cameras, 4000 steps for each ACT variant and 600 windows (8 streams x 50 steps) for the LSTM (a window
+  64x112 with cameras rendered at 128x224 (an exact 2x, which the JPEG decoder's DCT scaling does for free),
+  50 Hz cameras, 4000 steps for each ACT variant and 600 windows (8 streams x 50 steps) for the LSTM (a window
   puts ~400 distinct frames through the backbone, an ACT step 32: the LSTM's run is still the longer one).
   4000, not the 2000 it had: at 2000 both ACT variants' validation loss (held-out demonstration files) was
   still falling when the cosine schedule ended (docs/choices.md). A fresh, uninterrupted run took 77 min on
