@@ -91,6 +91,7 @@ class BiActConfig:
     # weight of the angle rows in the L1 term, the velocity and torque rows keeping 1 (chunk variants). With 1
     # (ACT's plain mean) a model that predicts (θ, θ̇, τ) gives its angles a third of the weight against the
     # KL term that a position-only model gives them: 3 restores the position-only balance for the angles
+    # (on the fast preset it did worse on every validation figure: docs/choices.md)
     loss_weight_pos: float = 1.0
 
     def __post_init__(self) -> None:
