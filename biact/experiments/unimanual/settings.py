@@ -6,10 +6,10 @@ chunk_size ...) or `steps` (optimizer steps; the LSTM's truncated-BPTT windows).
 true, "cosine"); anything that is not JSON is taken as a string. Each setting is checked by building the
 variant's config with it, so an unknown field or an impossible value is refused before anything runs.
 
-A run folder remembers its settings (DIR/settings.json, written on the first run that trains): a run resumed
-with other settings would pool checkpoints of two different models in one table, so it is refused, naming
-the file. The log and the table's header state the settings; no settings means the preset, as chosen a
-priori (presets.py).
+A run folder remembers its settings (DIR/settings.json, written on the folder's first run, whatever its
+stages): a run resumed with other settings would pool checkpoints of two different models in one table, so it
+is refused, naming the file. The log and the table's header state the settings; no settings means the preset,
+as chosen a priori (presets.py).
 """
 
 from __future__ import annotations
@@ -62,10 +62,9 @@ def apply(preset: Any, settings: dict[str, dict[str, Any]]) -> Any:
             else:
                 raise ConfigError("--set", f"{variant}.{name}", "unknown field",
                                   "steps or a BiActConfig field (policy_server/configuration_biact.py)")
-        mine = dict(overrides.get(variant, {}))
         try:
-            BiActConfig.from_preset(preset.model_preset, **{"image_size": preset.image_size, **mine},
-                                    variant=variant)
+            BiActConfig.from_preset(preset.model_preset, **{"image_size": preset.image_size,
+                                                            **overrides.get(variant, {})}, variant=variant)
         except (TypeError, ValueError) as exc:
             raise ConfigError("--set", variant, str(exc), "values the model config accepts") from None
     return dataclasses.replace(preset, steps=steps, overrides=overrides)
