@@ -20,7 +20,11 @@ Two checks, side by side for every checkpoint given:
   not in what was learned. Per trial it prints the outcome, the contact figures and the gripper: the lowest
   predicted angle (row 0 of every chunk), the follower's lowest angle, the largest predicted squeeze, the
   arm's tracking error (follower against the executed reference, joints 1-4, median over the autonomous
-  ticks) and how close the follower's tool centre came to the object's centre.
+  ticks) and how close the follower's tool centre came to the object's centre, split at that tick into the
+  part to the side and the height above it (a miss that stops above reads differently from one beside).
+  `--start-jitter-mm 25` starts the objects as the unimanual protocol does (the task's default otherwise); the
+  demonstrations' own seeds then replay the start states a checkpoint was trained on, so training starts
+  against validation starts separates a model that has not fitted its data from one that does not generalize.
 
     python -m benchmarks.force_diag openloop --checkpoint RUN/checkpoints/biact/seed0 \\
         RUN/checkpoints/biact-noforce/seed0 --episodes RUN/demos/omx/foam_ball_seed0002.mcap
@@ -213,9 +217,12 @@ def trial_figures(pol: LoggedPolicy, trace: dict[str, list]) -> dict[str, float]
             else math.nan
     if len(fpos):
         out["follower_grip_min_rad"] = float(fpos[:, GRIPPER].min())
-    dist = np.asarray(trace.get("ee_object_m", []), dtype=np.float64)
-    if len(dist):
-        out["ee_object_min_mm"] = float(dist.min() * 1e3)
+    offset = np.asarray(trace.get("ee_object_m", []), dtype=np.float64).reshape(-1, 3)
+    if len(offset):  # at the closest approach: how far, and how much of it is to the side and above
+        i = int(np.argmin(np.linalg.norm(offset, axis=1)))
+        out["ee_object_min_mm"] = float(np.linalg.norm(offset[i]) * 1e3)
+        out["ee_object_side_mm"] = float(np.linalg.norm(offset[i, :2]) * 1e3)
+        out["ee_object_above_mm"] = float(offset[i, 2] * 1e3)
     if len(rpos) and len(rpos) == len(fpos):
         live = np.isfinite(rpos).all(axis=1)
         if live.any():
@@ -274,6 +281,14 @@ def _closed_loop(args: argparse.Namespace) -> int:
             raise BiactError(f"--exec {m!r}: allowed {', '.join(EXEC_MODES)}")
     objects = [o.strip() for o in args.objects.split(",") if o.strip()]
     seeds = _seeds(args.seeds)
+    jitter = None
+    if args.start_jitter_mm is not None:
+        from sim.tasks.pick_place import start_jitter_from
+
+        try:  # checked before any checkpoint loads, with the task's own rule
+            jitter = start_jitter_from(args.start_jitter_mm * 1e-3)
+        except ValueError as e:
+            raise BiactError(f"--start-jitter-mm {args.start_jitter_mm:g}: {e}") from None
     records: list[dict[str, Any]] = []
     traces: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
     robot_config = str(args.robot_config) if args.robot_config else None
@@ -307,7 +322,8 @@ def _closed_loop(args: argparse.Namespace) -> int:
                     for seed in seeds:
                         pol.clear()
                         trace: dict[str, list] = {}
-                        r = rig.run_episode(pol, seed, label=label, max_s=args.max_s, trace=trace)
+                        r = rig.run_episode(pol, seed, label=label, max_s=args.max_s, trace=trace,
+                                            start_jitter_m=jitter)
                         phys = dict(getattr(r, "physics", {}) or {})
                         rec = {"checkpoint": str(ck), "label": label, "object": obj, "seed": seed,
                                "success": r.success, "failure": r.failure, "stages": r.stages, "law": r.law,
@@ -338,18 +354,19 @@ def _closed_loop(args: argparse.Namespace) -> int:
 def _print_closed(records: list[dict[str, Any]]) -> None:
     head = (f"{'execution':<26} {'object':<10} {'seed':>5} {'ok':>3} {'failure':<24} {'touch s':>7} "
             f"{'peak N':>7} {'min th^ grip':>12} {'min th grip':>11} {'max tau^':>8} {'arm err mrad':>12} "
-            f"{'ee-obj mm':>9}")
+            f"{'ee-obj mm':>9} {'side':>5} {'above':>5}")
     print(head)
     print("-" * len(head))
     for r in records:
         g = {k: r.get(k, math.nan) for k in ("pred_grip_min_rad", "follower_grip_min_rad",
                                             "pred_grip_tau_max_nm", "arm_track_err_mrad",
-                                            "ee_object_min_mm")}
+                                            "ee_object_min_mm", "ee_object_side_mm",
+                                            "ee_object_above_mm")}
         print(f"{r['label']:<26} {r['object'][:10]:<10} {r['seed']:>5} {'y' if r['success'] else 'n':>3} "
               f"{r['failure'][:24]:<24} {r['first_touch_s']:>7.2f} {r['peak_grip_n']:>7.2f} "
               f"{g['pred_grip_min_rad']:>12.3f} {g['follower_grip_min_rad']:>11.3f} "
               f"{g['pred_grip_tau_max_nm']:>8.3f} {g['arm_track_err_mrad']:>12.2f} "
-              f"{g['ee_object_min_mm']:>9.1f}")
+              f"{g['ee_object_min_mm']:>9.1f} {g['ee_object_side_mm']:>5.1f} {g['ee_object_above_mm']:>5.1f}")
     print("\nper execution (median over trials):")
     for label in dict.fromkeys(r["label"] for r in records):
         rs = [r for r in records if r["label"] == label]
@@ -357,7 +374,7 @@ def _print_closed(records: list[dict[str, Any]]) -> None:
         touched = sum(r["first_touch_s"] >= 0 for r in rs)
         med = {k: float(np.nanmedian([r.get(k, math.nan) for r in rs]))
                for k in ("peak_grip_n", "pred_grip_min_rad", "follower_grip_min_rad", "arm_track_err_mrad",
-                         "ee_object_min_mm")}
+                         "ee_object_min_mm", "ee_object_side_mm", "ee_object_above_mm")}
         vr = [r["vel_rows_to_path_std"] for r in rs if "vel_rows_to_path_std" in r]
         if vr:
             print(f"  {label:<26} predicted velocity rows vs the predicted angles' derivative (arm joints, "
@@ -367,7 +384,8 @@ def _print_closed(records: list[dict[str, Any]]) -> None:
               f"{med['peak_grip_n']:.2f} N, min predicted gripper {med['pred_grip_min_rad']:.3f} rad, "
               f"min follower gripper {med['follower_grip_min_rad']:.3f} rad, arm tracking "
               f"{med['arm_track_err_mrad']:.2f} mrad, closest tool centre to object "
-              f"{med['ee_object_min_mm']:.1f} mm")
+              f"{med['ee_object_min_mm']:.1f} mm ({med['ee_object_side_mm']:.1f} to the side, "
+              f"{med['ee_object_above_mm']:.1f} above)")
 
 
 def _plot(traces: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]], path: Path) -> None:
@@ -416,6 +434,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="closedloop: objects, comma-separated")
     parser.add_argument("--seeds", default="500-504", help="closedloop: start seeds, e.g. 500-509")
     parser.add_argument("--max-s", type=float, default=12.0, help="closedloop: sim seconds per trial")
+    parser.add_argument("--start-jitter-mm", type=float,
+                        help="closedloop: the object's start spread per axis in mm (25: the unimanual "
+                        "protocol's; default the task's own)")
     parser.add_argument("--render", type=hw_size, default=(128, 224),
                         help="closedloop: camera render size HxW (the unimanual fast preset's)")
     parser.add_argument("--robot-config", type=Path,

@@ -367,7 +367,8 @@ class EvalRig:
         spread per axis for this episode (None: the task's default, sim.tasks.pick_place.START_JITTER).
         `trace`, if given, receives the follower's measured positions per tick ("follower_pos") and the
         reference the autonomous law ran ("reference_pos", NaN while another law runs) and the distance of
-        its tool centre point from the object's centre ("ee_object_m") for fidelity checks; `gripper_trace`
+        its tool centre point minus the object's centre, world x, y, z in m ("ee_object_m", one [3] per tick;
+        a miss to the side and one that stops above read differently) for fidelity checks; `gripper_trace`
         every 10 ms from the switch on: "t" (s), the follower gripper's "tau" (its RFOB estimate, what the
         policy sees), "tau_true" (MuJoCo's contact torque on it), "pos" (rad), "held" (1 while both fingers
         touch the object)."""
@@ -400,8 +401,8 @@ class EvalRig:
                 trace.setdefault("reference_pos", []).append(
                     p.controller.ref_pos.copy() if live else np.full(len(self.joints), np.nan))
                 if ee_site >= 0:  # the follower's tool centre point from the object's centre (m)
-                    trace.setdefault("ee_object_m", []).append(float(np.linalg.norm(
-                        world.data.site_xpos[ee_site] - task.object_position(world))))
+                    trace.setdefault("ee_object_m", []).append(
+                        world.data.site_xpos[ee_site] - task.object_position(world))
             if on_frame is not None and k % frame_every == 0:
                 r = self.video_renderer()
                 r.set_state(world.qpos)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.force_diag import GRIPPER, LoggedPolicy, grasp_figures
+from benchmarks.force_diag import GRIPPER, LoggedPolicy, grasp_figures, trial_figures
 from common.errors import BiactError
 from policy_server.observation import ArmObservation, Observation
 from policy_server.runner import PolicyRunner
@@ -54,3 +54,15 @@ def test_grasp_window_is_where_the_leader_squeezes() -> None:
     assert g["leader_pos_open"] == pytest.approx(0.4) and g["pred_pos_open"] == pytest.approx(0.5)
     none = grasp_figures(np.zeros((10, 3, 5)), np.zeros((10, 3, 5)), grip_nm=0.05)
     assert none == {"grasp_steps": 0}
+
+
+def test_closest_approach_splits_into_side_and_above_at_the_closest_tick(tiny_ckpt) -> None:
+    pol = LoggedPolicy(PolicyRunner(tiny_ckpt), "as-trained")
+    # tool centre minus object centre per tick: far, then 30 mm above and 4 mm to the side, then away again
+    offsets = [np.array([0.05, 0.0, 0.08]), np.array([0.003, -0.004, 0.030]), np.array([0.0, 0.0, 0.045])]
+    figs = trial_figures(pol, {"ee_object_m": offsets})
+    assert figs["ee_object_min_mm"] == pytest.approx(np.hypot(5.0, 30.0))
+    assert figs["ee_object_side_mm"] == pytest.approx(5.0)
+    assert figs["ee_object_above_mm"] == pytest.approx(30.0)
+    below = trial_figures(pol, {"ee_object_m": [np.array([0.0, 0.002, -0.01])]})
+    assert below["ee_object_above_mm"] == pytest.approx(-10.0)  # a tool centre under the object's centre
