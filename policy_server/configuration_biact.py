@@ -93,6 +93,13 @@ class BiActConfig:
     # KL term that a position-only model gives them: 3 restores the position-only balance for the angles
     # (on the fast preset it did worse on every validation figure: docs/choices.md)
     loss_weight_pos: float = 1.0
+    # chunk variants: the network predicts each chunk row as a correction to the follower's state at the
+    # observation (policy_server.layers.bilateral_guess: pos_f, vel_f, -tau_f), as `lstm_residual` does for
+    # the recurrent one. Off (ACT's parameterization), the network regresses absolute angles through the
+    # transformer, and on the fast preset its row 0, ten milliseconds ahead, was 0.02 rad RMS off the recorded
+    # leader where copying the follower's own angle is 0.005 off. On, row 0 was right and the closed loop
+    # worse (the rows further ahead are what misses): docs/force_diagnosis.md, docs/choices.md
+    chunk_residual: bool = False
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(v) for v in self.image_size)  # JSON gives lists back
@@ -152,6 +159,9 @@ class BiActConfig:
         if self.loss_weight_pos != 1.0 and get_variant(self.variant).recurrent:
             raise ValueError(f"loss_weight_pos={self.loss_weight_pos}: the recurrent variant "
                              f"{self.variant!r} weighs its rows equally (1)")
+        if self.chunk_residual and get_variant(self.variant).recurrent:
+            raise ValueError(f"chunk_residual=True: the recurrent variant {self.variant!r} has its own "
+                             "residual (lstm_residual)")
         if len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"cameras={self.cameras!r}: duplicate names")
         for j in self.joints:

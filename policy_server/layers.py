@@ -7,11 +7,29 @@ layers are post-norm (ACT's default). Built on nn.MultiheadAttention, which disp
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
 from policy_server.backbone import IMAGENET_MEAN, IMAGENET_STD, ResNet18
+
+if TYPE_CHECKING:
+    from policy_server.configuration_biact import BiActConfig
+
+
+def bilateral_guess(cfg: BiActConfig, state_raw: torch.Tensor) -> torch.Tensor:
+    """The leader state that bilateral control implies from the follower's, raw units [..., Da]: per output
+    field (pos_f, vel_f, -tau_f). The follower tracks the leader's angle and velocity, and the leader feels
+    the follower's reaction torque with the sign inverted; a model that predicts a correction to this
+    (`lstm_residual`, `chunk_residual`) has that physics for free and learns only what moves the task on."""
+    n_j = len(cfg.joints)
+    parts = []
+    for f in cfg.out_fields:
+        i = cfg.in_fields.index(f)  # every variant reads the fields it predicts (policy_server.variants)
+        x = state_raw[..., i * n_j:(i + 1) * n_j]
+        parts.append(-x if f == "tau" else x)
+    return torch.cat(parts, dim=-1)
 
 
 class EncoderLayer(nn.Module):

@@ -23,7 +23,7 @@ from torch import nn
 
 from policy_server.backbone import try_load_imagenet
 from policy_server.configuration_biact import BiActConfig
-from policy_server.layers import DecoderLayer, EncoderLayer, ImageTokenizer, sine_table_1d
+from policy_server.layers import DecoderLayer, EncoderLayer, ImageTokenizer, bilateral_guess, sine_table_1d
 from policy_server.normalize import Normalizer
 
 
@@ -142,6 +142,8 @@ class BiActPolicy(nn.Module):
         eps = torch.randn_like(mu) if eps is None else eps.to(mu)
         z = mu + (0.5 * logvar).exp() * eps
         pred = self.net.decode(z, state, batch["images"])
+        if self.cfg.chunk_residual:
+            pred = pred + self._guess(batch["state"])
         valid = (~pad).unsqueeze(-1).to(pred.dtype)
         err = (pred.float() - target).abs() * valid  # [B, k, Da]
         n_valid = _valid_count(batch, valid)
@@ -161,4 +163,12 @@ class BiActPolicy(nn.Module):
         """Inference with z = 0. state [B, Ds] raw, images uint8 [B, N, H, W, 3] -> actions [B, k, Da] raw."""
         s = self.state_norm.normalize(state)
         z = torch.zeros(s.shape[0], self.cfg.latent_dim, device=s.device, dtype=s.dtype)
-        return self.action_norm.unnormalize(self.net.decode(z, s, images).float())
+        pred = self.net.decode(z, s, images).float()
+        if self.cfg.chunk_residual:
+            pred = pred + self._guess(state)
+        return self.action_norm.unnormalize(pred)
+
+    def _guess(self, state_raw: torch.Tensor) -> torch.Tensor:
+        """`chunk_residual`'s base of every chunk row: the follower's state at the observation, normalized
+        like the actions, [B, 1, Da] (policy_server.layers.bilateral_guess)."""
+        return self.action_norm.normalize(bilateral_guess(self.cfg, state_raw.float()))[:, None, :]

@@ -38,7 +38,7 @@ from torch import nn
 
 from policy_server.backbone import IMAGENET_MEAN, IMAGENET_STD, ResNet18, try_load_imagenet
 from policy_server.configuration_biact import BiActConfig
-from policy_server.layers import images_to_input
+from policy_server.layers import bilateral_guess, images_to_input
 from policy_server.normalize import Normalizer
 
 Hidden = tuple[torch.Tensor, torch.Tensor]  # (h, c), each [layers, B, hidden]
@@ -116,13 +116,7 @@ class LstmPolicy(nn.Module):
         if not self.cfg.lstm_residual:
             return torch.zeros(*state_raw.shape[:-1], self.cfg.action_dim, device=state_raw.device,
                                dtype=state_raw.dtype)
-        n_j = len(self.cfg.joints)
-        parts = []
-        for f in self.cfg.out_fields:
-            i = self.cfg.in_fields.index(f)
-            x = state_raw[..., i * n_j:(i + 1) * n_j]
-            parts.append(-x if f == "tau" else x)
-        return self.action_norm.normalize(torch.cat(parts, dim=-1))
+        return self.action_norm.normalize(bilateral_guess(self.cfg, state_raw))
 
     def zero_state(self, batch: int, device: torch.device, dtype: torch.dtype = torch.float32) -> Hidden:
         shape = (self.cfg.lstm_layers, batch, self.cfg.lstm_hidden)

@@ -43,6 +43,14 @@ def tiny_ckpt(tmp_path_factory, episodes) -> Path:
 
 
 @pytest.fixture(scope="session")
+def tiny_residual_ckpt(tmp_path_factory, episodes) -> Path:
+    """tiny_ckpt with chunk_residual (every chunk row a correction to the follower's state)."""
+    out = tmp_path_factory.mktemp("ckpt") / "tiny_residual"
+    return train(TrainConfig(data=episodes, out=out, preset="tiny", steps=5, image_size=IMAGE, progress=False,
+                             val_fraction=0.34, overrides={"chunk_size": 10, "chunk_residual": True}))
+
+
+@pytest.fixture(scope="session")
 def lstm_cfg(episodes):
     """The recurrent lstm variant's config, sized from the synthetic episodes."""
     from policy_server.configuration_biact import BiActConfig

@@ -22,10 +22,13 @@ def _inputs(policy, batch: int, seed: int = 3):  # noqa: ANN001, ANN202
 
 
 @pytest.mark.parametrize("name", engines.CPU_ORDER)
-def test_exported_engine_matches_eager(tiny_ckpt, name):
+@pytest.mark.parametrize("ckpt", ["tiny_ckpt", "tiny_residual_ckpt"])
+def test_exported_engine_matches_eager(request, ckpt, name):
+    """Also with chunk_residual: the follower's state added to every row is part of the exported graph."""
     if not engines.available(name):
         pytest.skip(f"{name} is not installed here")
-    policy, _ = load_policy(tiny_ckpt)
+    policy, _ = load_policy(request.getfixturevalue(ckpt))
+    assert policy.cfg.chunk_residual == (ckpt == "tiny_residual_ckpt")
     eager = InferenceEngine(policy, "cpu", "eager")
     fast = InferenceEngine(policy, "cpu", name)
     assert fast.mode == name, fast.fallbacks

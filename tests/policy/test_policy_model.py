@@ -354,3 +354,43 @@ def test_backbone_stride_16_doubles_the_token_grid_with_the_same_parameters(tmp_
     assert back.net.images(zeros)[0].shape == tokens.shape
     with pytest.raises(ValueError, match="backbone_stride=8: allowed 16, 32"):
         BiActConfig.tiny(backbone_stride=8)
+
+
+def test_chunk_residual_predicts_every_row_as_a_correction_to_the_followers_state():
+    """chunk_residual: on the same weights, every predicted row differs from the plain model's by the
+    follower's (pos, vel, -tau) minus the actions' mean (the base the network corrects), in the exported
+    predict_chunk and in the training loss; a network that outputs zeros then serves the follower's own state.
+    The recurrent variant is refused (it has lstm_residual)."""
+    from policy_server.layers import bilateral_guess
+    from policy_server.modeling_biact import BiActPolicy
+    from policy_server.samples import ChunkDataset, to_torch
+
+    eps = make_episodes(1, steps=20, image_size=IMAGE)
+    for variant in ("biact", "biact-noforce"):
+        base = BiActConfig.tiny(variant=variant, image_size=IMAGE, chunk_size=4).with_robot(
+            arms=eps[0].arms, joints=eps[0].joints, cameras=sorted(eps[0].images))
+        torch.manual_seed(0)
+        plain = BiActPolicy(base, load_pretrained=False).eval()
+        g = torch.Generator().manual_seed(1)
+        for norm in (plain.state_norm, plain.action_norm):  # stats other than (0, 1), as trained ones are
+            norm.mean.copy_(torch.randn(norm.mean.shape, generator=g))
+            norm.std.copy_(torch.rand(norm.std.shape, generator=g) + 0.5)
+        resid = BiActPolicy(dataclasses.replace(base, chunk_residual=True), load_pretrained=False).eval()
+        resid.load_state_dict(plain.state_dict())
+        batch = to_torch(ChunkDataset(eps, base).batch([0, 4, 8]), "cpu")
+        batch["latent_noise"] = torch.randn(3, base.latent_dim)
+        with torch.no_grad():
+            a = plain.predict_chunk(batch["state"], batch["images"])
+            b = resid.predict_chunk(batch["state"], batch["images"])
+            want = bilateral_guess(base, batch["state"]) - plain.action_norm.mean
+            torch.testing.assert_close(b - a, want[:, None, :].expand_as(a), rtol=1e-4, atol=1e-4)
+            _, p_plain = plain(batch)
+            _, p_resid = resid(batch)
+            assert p_resid["l1"] != pytest.approx(p_plain["l1"], rel=1e-3)  # the loss sees the same base
+            for p in resid.net.head.parameters():
+                p.zero_()
+            served = resid.predict_chunk(batch["state"], batch["images"])
+        follower = bilateral_guess(base, batch["state"])[:, None, :].expand_as(served)
+        torch.testing.assert_close(served, follower, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="chunk_residual.*lstm_residual"):
+        BiActConfig.tiny(variant="lstm", image_size=IMAGE, chunk_residual=True)
