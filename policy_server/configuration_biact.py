@@ -25,6 +25,12 @@ PRESETS = ("paper", "tiny")
 # live deployment leaves the arm on the last command instead of a cut-off; re-planned every row when steady.
 RECURRENT_CUSHION_ROWS = 5
 LR_SCHEDULES = ("constant", "cosine")
+# settings of the chunk variants only: (field, the value a recurrent model must keep, why)
+CHUNK_ONLY = (
+    ("image_shift_px", 0, "one shift would have to hold over a whole training window"),
+    ("loss_weight_pos", 1.0, "it weighs its rows equally"),
+    ("chunk_residual", False, "it has its own residual, lstm_residual"),
+)
 BACKBONES = ("resnet18",)
 BACKBONE_STRIDES = (16, 32)
 
@@ -151,17 +157,14 @@ class BiActConfig:
         if not 0 <= self.image_shift_px <= short_side // 4:
             raise ValueError(f"image_shift_px={self.image_shift_px}: must be in [0, {short_side // 4}] "
                              f"(a quarter of the image's shorter side, {short_side} px)")
-        if self.image_shift_px and get_variant(self.variant).recurrent:
-            raise ValueError(f"image_shift_px={self.image_shift_px}: the recurrent variant {self.variant!r} "
-                             "takes no image shift (0)")
         if not 0.0 < self.loss_weight_pos <= 100.0:
             raise ValueError(f"loss_weight_pos={self.loss_weight_pos}: must be in (0, 100]")
-        if self.loss_weight_pos != 1.0 and get_variant(self.variant).recurrent:
-            raise ValueError(f"loss_weight_pos={self.loss_weight_pos}: the recurrent variant "
-                             f"{self.variant!r} weighs its rows equally (1)")
-        if self.chunk_residual and get_variant(self.variant).recurrent:
-            raise ValueError(f"chunk_residual=True: the recurrent variant {self.variant!r} has its own "
-                             "residual (lstm_residual)")
+        if get_variant(self.variant).recurrent:
+            for name, off, why in CHUNK_ONLY:
+                value = getattr(self, name)
+                if value != off:
+                    raise ValueError(f"{name}={value!r}: the recurrent variant {self.variant!r} takes "
+                                     f"{off!r} ({why})")
         if len(set(self.cameras)) != len(self.cameras):
             raise ValueError(f"cameras={self.cameras!r}: duplicate names")
         for j in self.joints:

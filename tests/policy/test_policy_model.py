@@ -299,23 +299,36 @@ def test_image_shift_translates_each_camera_on_the_training_split_only():
         BiActConfig.tiny(variant="lstm", image_size=IMAGE, image_shift_px=2)
 
 
-def test_loss_weight_pos_weighs_the_angle_rows_of_the_l1_term_only():
-    """loss_weight_pos w: the L1 term is (w * L1_pos + L1_vel + L1_tau) / 3 for the force model (1: the plain
-    mean), the per-field parts and the KL unchanged, on the same weights, batch and latent noise; a
-    position-only model's L1 is scaled by w. Impossible and recurrent settings are refused."""
+def _twin_policies(variant: str, *, trained_stats: bool = False, **changes):  # noqa: ANN202
+    """(config, a tiny untrained BiActPolicy, the same weights under the config with `changes`, a batch of
+    three samples with its latent noise drawn). trained_stats: normalizer stats other than (0, 1), as trained
+    ones are, in both."""
     from policy_server.modeling_biact import BiActPolicy
     from policy_server.samples import ChunkDataset, to_torch
 
     eps = make_episodes(1, steps=20, image_size=IMAGE)
+    base = BiActConfig.tiny(variant=variant, image_size=IMAGE, chunk_size=4).with_robot(
+        arms=eps[0].arms, joints=eps[0].joints, cameras=sorted(eps[0].images))
+    torch.manual_seed(0)
+    plain = BiActPolicy(base, load_pretrained=False).eval()
+    if trained_stats:
+        g = torch.Generator().manual_seed(1)
+        for norm in (plain.state_norm, plain.action_norm):
+            norm.mean.copy_(torch.randn(norm.mean.shape, generator=g))
+            norm.std.copy_(torch.rand(norm.std.shape, generator=g) + 0.5)
+    other = BiActPolicy(dataclasses.replace(base, **changes), load_pretrained=False).eval()
+    other.load_state_dict(plain.state_dict())
+    batch = to_torch(ChunkDataset(eps, base).batch([0, 4, 8]), "cpu")
+    batch["latent_noise"] = torch.randn(3, base.latent_dim)
+    return base, plain, other, batch
+
+
+def test_loss_weight_pos_weighs_the_angle_rows_of_the_l1_term_only():
+    """loss_weight_pos w: the L1 term is (w * L1_pos + L1_vel + L1_tau) / 3 for the force model (1: the plain
+    mean), the per-field parts and the KL unchanged, on the same weights, batch and latent noise; a
+    position-only model's L1 is scaled by w. Impossible and recurrent settings are refused."""
     for variant, n_fields in (("biact", 3), ("biact-noforce", 1)):
-        base = BiActConfig.tiny(variant=variant, image_size=IMAGE, chunk_size=4).with_robot(
-            arms=eps[0].arms, joints=eps[0].joints, cameras=sorted(eps[0].images))
-        torch.manual_seed(0)
-        plain = BiActPolicy(base, load_pretrained=False).eval()
-        heavy = BiActPolicy(dataclasses.replace(base, loss_weight_pos=3.0), load_pretrained=False).eval()
-        heavy.load_state_dict(plain.state_dict())
-        batch = to_torch(ChunkDataset(eps, base).batch([0, 4, 8]), "cpu")
-        batch["latent_noise"] = torch.randn(3, base.latent_dim)
+        base, plain, heavy, batch = _twin_policies(variant, loss_weight_pos=3.0)
         with torch.no_grad():
             _, p1 = plain(batch)
             _, p3 = heavy(batch)
@@ -362,23 +375,9 @@ def test_chunk_residual_predicts_every_row_as_a_correction_to_the_followers_stat
     predict_chunk and in the training loss; a network that outputs zeros then serves the follower's own state.
     The recurrent variant is refused (it has lstm_residual)."""
     from policy_server.layers import bilateral_guess
-    from policy_server.modeling_biact import BiActPolicy
-    from policy_server.samples import ChunkDataset, to_torch
 
-    eps = make_episodes(1, steps=20, image_size=IMAGE)
     for variant in ("biact", "biact-noforce"):
-        base = BiActConfig.tiny(variant=variant, image_size=IMAGE, chunk_size=4).with_robot(
-            arms=eps[0].arms, joints=eps[0].joints, cameras=sorted(eps[0].images))
-        torch.manual_seed(0)
-        plain = BiActPolicy(base, load_pretrained=False).eval()
-        g = torch.Generator().manual_seed(1)
-        for norm in (plain.state_norm, plain.action_norm):  # stats other than (0, 1), as trained ones are
-            norm.mean.copy_(torch.randn(norm.mean.shape, generator=g))
-            norm.std.copy_(torch.rand(norm.std.shape, generator=g) + 0.5)
-        resid = BiActPolicy(dataclasses.replace(base, chunk_residual=True), load_pretrained=False).eval()
-        resid.load_state_dict(plain.state_dict())
-        batch = to_torch(ChunkDataset(eps, base).batch([0, 4, 8]), "cpu")
-        batch["latent_noise"] = torch.randn(3, base.latent_dim)
+        base, plain, resid, batch = _twin_policies(variant, trained_stats=True, chunk_residual=True)
         with torch.no_grad():
             a = plain.predict_chunk(batch["state"], batch["images"])
             b = resid.predict_chunk(batch["state"], batch["images"])
